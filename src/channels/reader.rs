@@ -1,0 +1,156 @@
+//! Reading stage files back, for resume: whole stages or nothing.
+//!
+//! A stage file is scanned front to back with `IgnoreEndMagic` and chunk CRCs
+//! checked, stopping at the first damaged record (DESIGN.md §2). The stage is
+//! complete only if a `StageEnd` for it was read, its count matches the messages
+//! before it, and its config hash is the one expected.
+
+use std::path::{Path, PathBuf};
+
+use prost::Message as _;
+
+use super::STAGE_END_TOPIC;
+use super::proto::StageEnd;
+use crate::stages::Stage;
+
+/// Why a stage file gives no complete stage.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    /// The file is absent.
+    #[error("{path}: no such stage file")]
+    Missing {
+        /// The file looked for.
+        path: PathBuf,
+    },
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// No readable StageEnd: the stage was interrupted (or the file damaged) before it finished.
+    #[error("{path}: stage `{stage}` is incomplete ({why})")]
+    Incomplete {
+        /// The file.
+        path: PathBuf,
+        /// The stage.
+        stage: &'static str,
+        /// What was found instead.
+        why: String,
+    },
+    /// The stage finished, but with another config.
+    #[error("{path}: stage `{stage}` was made with config {found}, the pipeline now hashes to {expected}")]
+    ConfigChanged {
+        /// The file.
+        path: PathBuf,
+        /// The stage.
+        stage: &'static str,
+        /// Hash stored in the file.
+        found: String,
+        /// Hash of the current config.
+        expected: String,
+    },
+}
+
+/// One message read back from a stage file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedMessage {
+    /// Its topic.
+    pub topic: String,
+    /// Its schema name, e.g. `foxglove.RawImage`.
+    pub schema: String,
+    /// The encoded protobuf payload, byte for byte as written.
+    pub data: Vec<u8>,
+}
+
+/// A complete stage: every message before its StageEnd, and the StageEnd.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageRecord {
+    /// Messages in file order.
+    pub messages: Vec<OwnedMessage>,
+    /// The marker.
+    pub end: StageEnd,
+}
+
+impl StageRecord {
+    /// The messages on `topic`.
+    pub fn on<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a OwnedMessage> + 'a {
+        self.messages.iter().filter(move |m| m.topic == topic)
+    }
+}
+
+/// Reads `stage` from the file at `path`; see [`read_stage`].
+///
+/// # Errors
+/// See [`ReadError`].
+pub fn read_stage_file(path: &Path, stage: Stage, expected_hash: Option<&str>) -> Result<StageRecord, ReadError> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ReadError::Missing { path: path.to_owned() });
+        }
+        Err(source) => return Err(ReadError::Io { path: path.to_owned(), source }),
+    };
+    read_stage(&bytes, path, stage, expected_hash)
+}
+
+/// Reads `stage` from the bytes of a stage file, which may be truncated or damaged.
+///
+/// Returns the whole stage or an error, never part of a stage. `path` only labels errors.
+///
+/// # Errors
+/// [`ReadError::Incomplete`] when no valid StageEnd is found; [`ReadError::ConfigChanged`]
+/// when `expected_hash` is given and differs from the stored one.
+pub fn read_stage(
+    bytes: &[u8],
+    path: &Path,
+    stage: Stage,
+    expected_hash: Option<&str>,
+) -> Result<StageRecord, ReadError> {
+    let incomplete = |why: String| ReadError::Incomplete { path: path.to_owned(), stage: stage.name(), why };
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let stream = mcap::MessageStream::new_with_options(bytes, options).map_err(|e| incomplete(e.to_string()))?;
+    let mut messages = Vec::new();
+    let mut stop = String::from("no StageEnd");
+    for item in stream {
+        let msg = match item {
+            Ok(m) => m,
+            Err(e) => {
+                stop = format!("no StageEnd before damage: {e}");
+                break;
+            }
+        };
+        if msg.channel.topic == STAGE_END_TOPIC {
+            let end = StageEnd::decode(msg.data.as_ref()).map_err(|e| incomplete(format!("bad StageEnd: {e}")))?;
+            if end.stage != stage.name() {
+                return Err(incomplete(format!("it holds stage `{}`", end.stage)));
+            }
+            if usize::try_from(end.message_count).ok() != Some(messages.len()) {
+                return Err(incomplete(format!(
+                    "StageEnd counts {} messages, the file has {}",
+                    end.message_count,
+                    messages.len()
+                )));
+            }
+            if let Some(expected) = expected_hash
+                && expected != end.config_hash
+            {
+                return Err(ReadError::ConfigChanged {
+                    path: path.to_owned(),
+                    stage: stage.name(),
+                    found: end.config_hash,
+                    expected: expected.to_owned(),
+                });
+            }
+            return Ok(StageRecord { messages, end });
+        }
+        messages.push(OwnedMessage {
+            topic: msg.channel.topic.clone(),
+            schema: msg.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            data: msg.data.into_owned(),
+        });
+    }
+    Err(incomplete(stop))
+}

@@ -1,0 +1,169 @@
+//! Pure camera geometry: no ECS, no IO.
+//!
+//! # Conventions (stated once, here)
+//! - Camera axes are **OpenCV**: +x right, +y down, +z forward (the viewing direction).
+//! - Poses are `world_from_camera` (camera-to-world): `p_world = world_from_camera * p_camera`.
+//!   The reference frame's pose is the identity (DESIGN.md §1).
+//! - Pixel coordinates: (0, 0) is the centre of the top-left pixel, x right, y down.
+//!   COLMAP and nerfstudio put that centre at (0.5, 0.5); their importers subtract 0.5.
+//! - Other axis conventions are converted on import: OpenGL/Blender/NeRF
+//!   (+x right, +y up, +z back) by [`opencv_from_opengl`], LLFF
+//!   (`[down, right, back]`) by [`opencv_from_llff`].
+
+use glam::{DAffine3, DMat3, DVec3};
+use serde::{Deserialize, Serialize};
+
+/// Pinhole intrinsics in pixels of one image, OpenCV pixel convention.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct Pinhole {
+    /// Focal lengths, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// OpenCV "plumb_bob" coefficients `k1 k2 p1 p2 k3`, zero-padded; empty when none.
+    pub distortion: Vec<f64>,
+}
+
+impl Pinhole {
+    /// A camera with principal point at the image centre and no distortion.
+    pub fn centred(focal_px: f64, width: u32, height: u32) -> Self {
+        Self {
+            fx: focal_px,
+            fy: focal_px,
+            cx: (f64::from(width) - 1.0) / 2.0,
+            cy: (f64::from(height) - 1.0) / 2.0,
+            width,
+            height,
+            distortion: Vec::new(),
+        }
+    }
+
+    /// The same camera for the image resized to `width` x `height`.
+    ///
+    /// Pixel centres map as `x' = (x + 0.5) * s - 0.5`.
+    pub fn resized(&self, width: u32, height: u32) -> Self {
+        let sx = f64::from(width) / f64::from(self.width);
+        let sy = f64::from(height) / f64::from(self.height);
+        Self {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+            width,
+            height,
+            distortion: self.distortion.clone(),
+        }
+    }
+
+    /// The row-major 3x3 camera matrix K.
+    pub fn k_row_major(&self) -> [f64; 9] {
+        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+    }
+}
+
+/// `world_from_camera` from a row-major 3x4 `[R | t]`.
+pub fn affine_from_rows(rows: &[[f64; 4]; 3]) -> DAffine3 {
+    let [r0, r1, r2] = rows;
+    DAffine3 {
+        matrix3: DMat3::from_cols(
+            DVec3::new(r0[0], r1[0], r2[0]),
+            DVec3::new(r0[1], r1[1], r2[1]),
+            DVec3::new(r0[2], r1[2], r2[2]),
+        ),
+        translation: DVec3::new(r0[3], r1[3], r2[3]),
+    }
+}
+
+/// The row-major 3x4 `[R | t]` of a pose, flattened to 12 numbers.
+pub fn rows_from_affine(pose: &DAffine3) -> [f64; 12] {
+    let m = pose.matrix3;
+    let t = pose.translation;
+    [
+        m.x_axis.x, m.y_axis.x, m.z_axis.x, t.x, //
+        m.x_axis.y, m.y_axis.y, m.z_axis.y, t.y, //
+        m.x_axis.z, m.y_axis.z, m.z_axis.z, t.z,
+    ]
+}
+
+/// Converts an OpenGL-axes camera pose (+y up, +z back) to OpenCV axes: `c2w @ diag(1,-1,-1)`.
+pub fn opencv_from_opengl(world_from_camera_gl: &DAffine3) -> DAffine3 {
+    let m = world_from_camera_gl.matrix3;
+    DAffine3 {
+        matrix3: DMat3::from_cols(m.x_axis, -m.y_axis, -m.z_axis),
+        translation: world_from_camera_gl.translation,
+    }
+}
+
+/// Converts an LLFF pose (columns `[down, right, back]`) to OpenCV axes `[right, down, forward]`.
+pub fn opencv_from_llff(world_from_camera_llff: &DAffine3) -> DAffine3 {
+    let m = world_from_camera_llff.matrix3;
+    DAffine3 {
+        matrix3: DMat3::from_cols(m.y_axis, m.x_axis, -m.z_axis),
+        translation: world_from_camera_llff.translation,
+    }
+}
+
+/// `world_from_camera` from a COLMAP `camera_from_world` quaternion (w, x, y, z) and translation.
+pub fn world_from_colmap(qvec_wxyz: [f64; 4], tvec: [f64; 3]) -> DAffine3 {
+    let [w, x, y, z] = qvec_wxyz;
+    let q = glam::DQuat::from_xyzw(x, y, z, w).normalize();
+    let camera_from_world = DAffine3::from_rotation_translation(q, DVec3::from_array(tvec));
+    camera_from_world.inverse()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_round_trip() {
+        let rows = [
+            [0.0, -1.0, 0.0, 1.5],
+            [1.0, 0.0, 0.0, -2.0],
+            [0.0, 0.0, 1.0, 3.25],
+        ];
+        let flat = rows_from_affine(&affine_from_rows(&rows));
+        let expected: Vec<f64> = rows.iter().flatten().copied().collect();
+        assert_eq!(flat.to_vec(), expected);
+    }
+
+    #[test]
+    fn llff_and_opengl_agree_on_the_same_camera() {
+        // A camera looking down world -z with OpenGL axes is the identity in OpenGL;
+        // in LLFF columns it is [down, right, back] = [-y, x, z].
+        let gl = DAffine3::IDENTITY;
+        let llff = DAffine3 {
+            matrix3: DMat3::from_cols(-DVec3::Y, DVec3::X, DVec3::Z),
+            translation: DVec3::ZERO,
+        };
+        let a = opencv_from_opengl(&gl);
+        let b = opencv_from_llff(&llff);
+        assert!(a.abs_diff_eq(b, 1e-12), "{a:?} != {b:?}");
+        // The OpenCV forward axis (+z camera) points along world -z.
+        assert!(a.transform_vector3(DVec3::Z).abs_diff_eq(-DVec3::Z, 1e-12));
+    }
+
+    #[test]
+    fn colmap_pose_inverts() {
+        let pose = world_from_colmap([1.0, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0]);
+        // camera_from_world translation t means the centre is -R^T t.
+        assert!(pose.translation.abs_diff_eq(DVec3::new(-1.0, -2.0, -3.0), 1e-12));
+    }
+
+    #[test]
+    fn resize_keeps_the_centre() {
+        let cam = Pinhole::centred(400.0, 504, 378);
+        let half = cam.resized(252, 189);
+        assert!((half.cx - (252.0 - 1.0) / 2.0).abs() < 1e-12);
+        assert!((half.cy - (189.0 - 1.0) / 2.0).abs() < 1e-12);
+        assert!((half.fx - 200.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,292 @@
+//! Drives a run: the run folder and its lock, restoring finished stages on
+//! resume, running `Preprocess` once and `TrainStep` per step.
+
+use std::fs::File;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::app::{Preprocess, Step, TrainStep, build_world};
+use crate::channels::{LogTarget, McapLog, ReadError, RunMetadata, read_stage_file};
+use crate::config::Pipeline;
+use crate::stages::{PipelineError, RunPlan, RunStatus, Stage, ingest};
+
+/// Name of the lock file in a run folder.
+pub const LOCK_FILE: &str = "run.lock";
+/// Name of the resolved pipeline written into a run folder.
+pub const RESOLVED_CONFIG: &str = "pipeline.resolved.toml";
+
+/// What the command line asks of a run.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RunOptions {
+    /// Write here instead of `runs/<run-id>/`.
+    pub run_dir: Option<PathBuf>,
+    /// Reuse every finished stage of an existing run.
+    pub resume: bool,
+    /// Recompute from this stage on (earlier stages are restored).
+    pub from: Option<Stage>,
+    /// Stop cleanly after this stage.
+    pub until: Option<Stage>,
+    /// Run only this stage (earlier stages are restored).
+    pub only: Option<Stage>,
+}
+
+/// Errors of a run.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The run folder cannot be used.
+    #[error("{path}: {why}")]
+    RunDir {
+        /// The folder.
+        path: PathBuf,
+        /// What is wrong.
+        why: String,
+    },
+    /// Another process holds the run folder.
+    #[error("{path}: the run folder is locked by another sanerf-run ({holder}); wait for it or choose another --run-dir")]
+    Locked {
+        /// The lock file.
+        path: PathBuf,
+        /// What the lock file says of its holder.
+        holder: String,
+    },
+    /// A stage that must be restored is not complete.
+    #[error("cannot restore stage `{stage}`, which --from/--only needs: {source}")]
+    Restore {
+        /// The stage.
+        stage: Stage,
+        /// Why.
+        source: ReadError,
+    },
+    /// A stage failed.
+    #[error("stage `{stage}`: {source}")]
+    Stage {
+        /// The stage.
+        stage: Stage,
+        /// Why.
+        source: PipelineError,
+    },
+}
+
+impl RunError {
+    /// Whether the run stopped only because a stage is not implemented yet.
+    pub fn is_not_implemented(&self) -> bool {
+        matches!(self, Self::Stage { source: PipelineError::NotImplemented { .. }, .. })
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunReport {
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// Stages reloaded from their files.
+    pub restored: Vec<Stage>,
+    /// Stages computed by this run.
+    pub computed: Vec<Stage>,
+    /// The last stage the plan included.
+    pub last: Stage,
+}
+
+/// A progress bar with rate and ETA on stderr (hidden when stderr is not a terminal).
+pub fn progress_bar(name: &str, len: Option<u64>) -> ProgressBar {
+    let bar = ProgressBar::new(len.unwrap_or(0));
+    let template = "{prefix:>14} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}";
+    if let Ok(style) = ProgressStyle::with_template(template) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_prefix(name.to_owned());
+    bar
+}
+
+/// Runs `pipeline` as `opts` asks.
+///
+/// # Errors
+/// [`RunError`]; a [`PipelineError::NotImplemented`] stop is an error too (exit 1),
+/// after every earlier stage has been saved.
+pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
+    let reuse = opts.resume || opts.from.is_some() || opts.only.is_some();
+    let run_dir = match &opts.run_dir {
+        Some(d) => d.clone(),
+        None if reuse => latest_run(&pipeline.file.run.runs_dir, pipeline.name())?,
+        None => new_run_dir(&pipeline.file.run.runs_dir, pipeline.name()),
+    };
+    let has_stages = Stage::ALL.iter().any(|s| run_dir.join(s.file_name()).exists());
+    if has_stages && !reuse {
+        return Err(RunError::RunDir {
+            path: run_dir,
+            why: "holds an earlier run; pass --resume to continue it, or choose another --run-dir".into(),
+        });
+    }
+    if reuse && !run_dir.is_dir() {
+        return Err(RunError::RunDir { path: run_dir, why: "no such run folder to resume".into() });
+    }
+    std::fs::create_dir_all(&run_dir).map_err(|e| RunError::RunDir { path: run_dir.clone(), why: e.to_string() })?;
+    if pipeline.file.ingest.path.starts_with(std::fs::canonicalize(&run_dir).unwrap_or_default()) {
+        return Err(RunError::RunDir { path: run_dir, why: "the scene (ingest.path) is inside the run folder".into() });
+    }
+    let _lock = lock(&run_dir)?;
+    let io = |e: std::io::Error| RunError::RunDir { path: run_dir.clone(), why: e.to_string() };
+    std::fs::write(run_dir.join(RESOLVED_CONFIG), pipeline.to_toml()).map_err(io)?;
+    log::info!("run folder {}", run_dir.display());
+    log::info!("resolved pipeline (hash {}):\n{}", pipeline.hash(), pipeline.to_toml());
+
+    let first = opts.only.or(opts.from).unwrap_or(Stage::Ingest);
+    let last = opts.only.or(opts.until).or(pipeline.file.run.until).unwrap_or(Stage::Metrics);
+    let plan = RunPlan { first, last };
+    let meta = RunMetadata {
+        config_toml: pipeline.to_toml(),
+        config_hash: pipeline.hash(),
+        stage_hashes: pipeline.stage_hashes(),
+    };
+    let log = McapLog::new(LogTarget::Dir(run_dir.clone()), meta.clone());
+    let mut world = build_world(pipeline, log, plan);
+
+    // Restore: stages before `first` must be complete; from `first` on, --resume reuses
+    // complete stages until the first one that is not.
+    let mut restored = Vec::new();
+    for stage in Stage::ALL.into_iter().filter(|s| s.is_preprocess() && *s <= last) {
+        let must = stage < first;
+        if !must && !(opts.resume && opts.from.is_none() && opts.only.is_none()) {
+            break;
+        }
+        let path = run_dir.join(stage.file_name());
+        let hash = meta.stage_hashes.get(&stage).map(String::as_str);
+        match restore(&mut world, stage, &path, hash) {
+            Ok(()) => {
+                log::info!("stage `{stage}`: restored from {}", path.display());
+                restored.push(stage);
+            }
+            Err(source) if must => return Err(RunError::Restore { stage, source }),
+            Err(e) => {
+                if !matches!(e, ReadError::Missing { .. }) {
+                    log::warn!("stage `{stage}` is recomputed: {e}");
+                }
+                break;
+            }
+        }
+    }
+
+    world.run_schedule(Preprocess);
+    check(&mut world)?;
+    let mut computed: Vec<Stage> =
+        Stage::ALL.into_iter().filter(|s| s.is_preprocess() && *s >= first && *s <= last && !restored.contains(s)).collect();
+    if last.is_preprocess() {
+        return Ok(RunReport { run_dir, restored, computed, last });
+    }
+    let steps = pipeline.file.run.steps;
+    let bar = progress_bar("train", Some(steps));
+    for step in 0..steps {
+        world.insert_resource(Step(step));
+        world.run_schedule(TrainStep);
+        check(&mut world)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    computed.extend(Stage::ALL.into_iter().filter(|s| !s.is_preprocess() && *s <= last));
+    Ok(RunReport { run_dir, restored, computed, last })
+}
+
+/// Loads one complete stage file back into the world.
+fn restore(world: &mut bevy_ecs::world::World, stage: Stage, path: &Path, hash: Option<&str>) -> Result<(), ReadError> {
+    match stage {
+        Stage::Ingest => {
+            let record = read_stage_file(path, stage, hash)?;
+            let out = ingest::restore(&record, path).map_err(|e| ReadError::Incomplete {
+                path: path.to_owned(),
+                stage: stage.name(),
+                why: e.to_string(),
+            })?;
+            out.insert_into(world);
+            Ok(())
+        }
+        // Not implemented yet, so never written: nothing to restore.
+        _ => Err(ReadError::Missing { path: path.to_owned() }),
+    }
+}
+
+fn check(world: &mut bevy_ecs::world::World) -> Result<(), RunError> {
+    let mut status = world.resource_mut::<RunStatus>();
+    match status.failure.take() {
+        Some((stage, source)) => Err(RunError::Stage { stage, source }),
+        None => Ok(()),
+    }
+}
+
+/// Takes the run folder's lock for the life of the returned file.
+fn lock(dir: &Path) -> Result<File, RunError> {
+    let path = dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| RunError::RunDir { path: path.clone(), why: e.to_string() })?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_owned();
+            return Err(RunError::Locked { path, holder: if holder.is_empty() { "unknown".into() } else { holder } });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(RunError::RunDir { path, why: e.to_string() }),
+    }
+    let mut f = &file;
+    let _ = f.set_len(0);
+    let _ = writeln!(f, "pid {}", std::process::id());
+    Ok(file)
+}
+
+/// `runs/<YYYYmmdd-HHMMSS>-<name>`, with a counter if that exists.
+fn new_run_dir(runs: &Path, name: &str) -> PathBuf {
+    let secs = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
+    let t = secs % 86_400;
+    let id = format!("{y:04}{mo:02}{d:02}-{:02}{:02}{:02}-{name}", t / 3600, t / 60 % 60, t % 60);
+    let mut dir = runs.join(&id);
+    let mut n = 2;
+    while dir.exists() {
+        dir = runs.join(format!("{id}-{n}"));
+        n += 1;
+    }
+    dir
+}
+
+/// The newest run folder of `name` under `runs`.
+fn latest_run(runs: &Path, name: &str) -> Result<PathBuf, RunError> {
+    let none = || RunError::RunDir { path: runs.to_owned(), why: format!("no run of `{name}` to resume; pass --run-dir") };
+    let entries = std::fs::read_dir(runs).map_err(|_| none())?;
+    let suffix = format!("-{name}");
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains(&suffix)))
+        .collect();
+    dirs.sort();
+    dirs.pop().ok_or_else(none)
+}
+
+/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian (H. Hinnant's algorithm).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(20_436), (2025, 12, 14));
+    }
+}

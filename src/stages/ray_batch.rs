@@ -1,0 +1,16 @@
+//! Stage `ray_batch`: random pixel rays plus keypoint rays, NDC for forward-facing scenes.
+//!
+//! Not implemented yet (issue #5). Its system stops the run cleanly, after every
+//! earlier stage has finished and been saved; it writes no output and fakes none.
+
+use bevy_ecs::schedule::Schedule;
+
+use super::{NoConfig, Stage, add_not_implemented};
+
+/// Config of `[ray_batch]`: no keys until the stage is implemented.
+pub type RayBatchConfig = NoConfig;
+
+/// Adds the stage's system to `schedule` (the `TrainStep` schedule).
+pub fn add_to(schedule: &mut Schedule) {
+    add_not_implemented(schedule, Stage::RayBatch, "issue #5");
+}

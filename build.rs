@@ -16,7 +16,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let fds = protox::compile(&protos, ["schemas"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
-    std::fs::write(out.join("sanerf.fds.bin"), prost::Message::encode_to_vec(&fds))?;
+    std::fs::write(
+        out.join("sanerf.fds.bin"),
+        prost::Message::encode_to_vec(&fds),
+    )?;
     prost_build::Config::new().compile_fds(fds)?;
     Ok(())
 }

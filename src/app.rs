@@ -1,7 +1,9 @@
 //! Builds the `World` and the two schedules; nothing else.
 
 use bevy_ecs::prelude::{IntoScheduleConfigs, Resource};
-use bevy_ecs::schedule::{LogLevel, Schedule, ScheduleBuildSettings, ScheduleLabel, SingleThreadedExecutor};
+use bevy_ecs::schedule::{
+    LogLevel, Schedule, ScheduleBuildSettings, ScheduleLabel, SingleThreadedExecutor,
+};
 use bevy_ecs::world::World;
 
 use crate::channels::McapLog;
@@ -27,7 +29,10 @@ pub struct Seed(pub u64);
 fn schedule(label: impl ScheduleLabel) -> Schedule {
     let mut s = Schedule::new(label);
     s.set_executor(SingleThreadedExecutor::new());
-    s.set_build_settings(ScheduleBuildSettings { ambiguity_detection: LogLevel::Error, ..Default::default() });
+    s.set_build_settings(ScheduleBuildSettings {
+        ambiguity_detection: LogLevel::Error,
+        ..Default::default()
+    });
     s
 }
 
@@ -44,7 +49,16 @@ pub fn preprocess_schedule() -> Schedule {
 /// The `TrainStep` schedule with its five stages, chained.
 pub fn train_schedule() -> Schedule {
     let mut s = schedule(TrainStep);
-    s.configure_sets((Stage::PoseNet, Stage::RayBatch, Stage::Render, Stage::Loss, Stage::Metrics).chain());
+    s.configure_sets(
+        (
+            Stage::PoseNet,
+            Stage::RayBatch,
+            Stage::Render,
+            Stage::Loss,
+            Stage::Metrics,
+        )
+            .chain(),
+    );
     stages::pose_net::add_to(&mut s);
     stages::ray_batch::add_to(&mut s);
     stages::render::add_to(&mut s);

@@ -8,7 +8,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::stages::{Stage, ingest::IngestConfig, loss, metrics, pose_net, ray_batch, reference_frame, render, sift_triplets};
+use crate::stages::{
+    Stage, ingest::IngestConfig, loss, metrics, pose_net, ray_batch, reference_frame, render,
+    sift_triplets,
+};
 
 /// Default training-step budget.
 pub const DEFAULT_STEPS: u64 = 2000;
@@ -31,7 +34,13 @@ pub struct RunConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { seed: 0, steps: DEFAULT_STEPS, until: None, runs_dir: PathBuf::from("runs"), name: None }
+        Self {
+            seed: 0,
+            steps: DEFAULT_STEPS,
+            until: None,
+            runs_dir: PathBuf::from("runs"),
+            name: None,
+        }
     }
 }
 
@@ -117,7 +126,10 @@ impl Pipeline {
     /// # Errors
     /// [`ConfigError`] naming the file or key.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
         Self::from_toml(&text, path, overrides)
     }
 
@@ -130,11 +142,19 @@ impl Pipeline {
             let at = e.span().map_or(0, |s| s.start).min(text.len());
             let line = text[..at].matches('\n').count() + 1;
             let line_text = text.lines().nth(line - 1).unwrap_or("").trim().to_owned();
-            ConfigError::Parse { path: path.to_owned(), line, text: line_text, message: e.message().trim().to_owned() }
+            ConfigError::Parse {
+                path: path.to_owned(),
+                line,
+                text: line_text,
+                message: e.message().trim().to_owned(),
+            }
         };
         // Parse into the typed sections first, so that errors carry their line.
         let mut file: PipelineFile = toml::from_str(text).map_err(parse_error)?;
-        let base = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let base = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
         if file.ingest.path.is_relative() {
             file.ingest.path = base.join(&file.ingest.path);
         }
@@ -142,24 +162,49 @@ impl Pipeline {
             file = apply_overrides(&file, overrides)?;
         }
         if file.run.name.is_none() {
-            file.run.name = Some(path.file_stem().map_or("run".into(), |s| s.to_string_lossy().into_owned()));
+            file.run.name = Some(
+                path.file_stem()
+                    .map_or("run".into(), |s| s.to_string_lossy().into_owned()),
+            );
         }
-        let invalid = |key: &str, why: String| ConfigError::Invalid { path: path.to_owned(), key: key.to_owned(), why };
+        let invalid = |key: &str, why: String| ConfigError::Invalid {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            why,
+        };
         match std::fs::canonicalize(&file.ingest.path) {
             Ok(p) if p.is_dir() => file.ingest.path = p,
-            Ok(p) => return Err(invalid("ingest.path", format!("{} is not a folder", p.display()))),
-            Err(e) => return Err(invalid("ingest.path", format!("{}: {e}", file.ingest.path.display()))),
+            Ok(p) => {
+                return Err(invalid(
+                    "ingest.path",
+                    format!("{} is not a folder", p.display()),
+                ));
+            }
+            Err(e) => {
+                return Err(invalid(
+                    "ingest.path",
+                    format!("{}: {e}", file.ingest.path.display()),
+                ));
+            }
         }
-        file.ingest.validate().map_err(|(key, why)| invalid(&key, why))?;
+        file.ingest
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
         if file.run.steps == 0 {
             return Err(invalid("run.steps", "must be at least 1".into()));
         }
         if let Some(name) = &file.run.name
             && (name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.'))
         {
-            return Err(invalid("run.name", format!("`{name}` cannot name a folder")));
+            return Err(invalid(
+                "run.name",
+                format!("`{name}` cannot name a folder"),
+            ));
         }
-        Ok(Self { path: path.to_owned(), file })
+        Ok(Self {
+            path: path.to_owned(),
+            file,
+        })
     }
 
     /// The run name.
@@ -212,15 +257,24 @@ fn json<T: Serialize>(section: &T) -> String {
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Applies `section.key=value` overrides; a value is read as TOML, else as a string.
 /// A relative `ingest.path` given here is relative to the working directory.
 fn apply_overrides(file: &PipelineFile, overrides: &[String]) -> Result<PipelineFile, ConfigError> {
-    let mut table = toml::Table::try_from(file).map_err(|e| ConfigError::Override { arg: String::new(), why: e.to_string() })?;
+    let mut table = toml::Table::try_from(file).map_err(|e| ConfigError::Override {
+        arg: String::new(),
+        why: e.to_string(),
+    })?;
     for arg in overrides {
-        let bad = |why: String| ConfigError::Override { arg: arg.clone(), why };
+        let bad = |why: String| ConfigError::Override {
+            arg: arg.clone(),
+            why,
+        };
         let Some((key, value)) = arg.split_once('=') else {
             return Err(bad("expected section.key=value".into()));
         };
@@ -248,7 +302,12 @@ fn apply_overrides(file: &PipelineFile, overrides: &[String]) -> Result<Pipeline
             return Err(bad(e.message().trim().to_owned()));
         }
     }
-    table.try_into().map_err(|e: toml::de::Error| ConfigError::Override { arg: overrides.join(" "), why: e.message().to_owned() })
+    table
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Override {
+            arg: overrides.join(" "),
+            why: e.message().to_owned(),
+        })
 }
 
 #[cfg(test)]
@@ -262,7 +321,9 @@ mod tests {
 
     #[test]
     fn unknown_key_names_line_and_key() {
-        let Err(e) = load("[ingest]\npath = \".\"\nwidht = 3\n", &[]) else { panic!("accepted a typo") };
+        let Err(e) = load("[ingest]\npath = \".\"\nwidht = 3\n", &[]) else {
+            panic!("accepted a typo")
+        };
         let msg = e.to_string();
         assert!(msg.starts_with("p.toml:3:"), "{msg}");
         assert!(msg.contains("widht"), "{msg}");
@@ -270,12 +331,19 @@ mod tests {
 
     #[test]
     fn set_overrides_and_validates() -> Result<(), Box<dyn std::error::Error>> {
-        let p = load("[ingest]\npath = \".\"\n", &["ingest.width=64", "run.seed=7"])?;
+        let p = load(
+            "[ingest]\npath = \".\"\n",
+            &["ingest.width=64", "run.seed=7"],
+        )?;
         assert_eq!(p.file.ingest.width, Some(64));
         assert_eq!(p.file.run.seed, 7);
-        let Err(e) = load("[ingest]\npath = \".\"\n", &["ingest.nope=1"]) else { panic!("accepted unknown key") };
+        let Err(e) = load("[ingest]\npath = \".\"\n", &["ingest.nope=1"]) else {
+            panic!("accepted unknown key")
+        };
         assert!(e.to_string().contains("nope"), "{e}");
-        let Err(e) = load("[ingest]\npath = \".\"\n", &["ingest.width=0"]) else { panic!("accepted width 0") };
+        let Err(e) = load("[ingest]\npath = \".\"\n", &["ingest.width=0"]) else {
+            panic!("accepted width 0")
+        };
         assert!(e.to_string().contains("ingest.width"), "{e}");
         Ok(())
     }

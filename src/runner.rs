@@ -45,7 +45,9 @@ pub enum RunError {
         why: String,
     },
     /// Another process holds the run folder.
-    #[error("{path}: the run folder is locked by another sanerf-run ({holder}); wait for it or choose another --run-dir")]
+    #[error(
+        "{path}: the run folder is locked by another sanerf-run ({holder}); wait for it or choose another --run-dir"
+    )]
     Locked {
         /// The lock file.
         path: PathBuf,
@@ -73,7 +75,13 @@ pub enum RunError {
 impl RunError {
     /// Whether the run stopped only because a stage is not implemented yet.
     pub fn is_not_implemented(&self) -> bool {
-        matches!(self, Self::Stage { source: PipelineError::NotImplemented { .. }, .. })
+        matches!(
+            self,
+            Self::Stage {
+                source: PipelineError::NotImplemented { .. },
+                ..
+            }
+        )
     }
 }
 
@@ -113,28 +121,51 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
         None if reuse => latest_run(&pipeline.file.run.runs_dir, pipeline.name())?,
         None => new_run_dir(&pipeline.file.run.runs_dir, pipeline.name()),
     };
-    let has_stages = Stage::ALL.iter().any(|s| run_dir.join(s.file_name()).exists());
+    let has_stages = Stage::ALL
+        .iter()
+        .any(|s| run_dir.join(s.file_name()).exists());
     if has_stages && !reuse {
         return Err(RunError::RunDir {
             path: run_dir,
-            why: "holds an earlier run; pass --resume to continue it, or choose another --run-dir".into(),
+            why: "holds an earlier run; pass --resume to continue it, or choose another --run-dir"
+                .into(),
         });
     }
     if reuse && !run_dir.is_dir() {
-        return Err(RunError::RunDir { path: run_dir, why: "no such run folder to resume".into() });
+        return Err(RunError::RunDir {
+            path: run_dir,
+            why: "no such run folder to resume".into(),
+        });
     }
-    std::fs::create_dir_all(&run_dir).map_err(|e| RunError::RunDir { path: run_dir.clone(), why: e.to_string() })?;
-    if pipeline.file.ingest.path.starts_with(std::fs::canonicalize(&run_dir).unwrap_or_default()) {
-        return Err(RunError::RunDir { path: run_dir, why: "the scene (ingest.path) is inside the run folder".into() });
+    if std::path::absolute(&run_dir).is_ok_and(|d| d.starts_with(&pipeline.file.ingest.path)) {
+        return Err(RunError::RunDir {
+            path: run_dir,
+            why: "is inside the scene folder (ingest.path); write runs elsewhere".into(),
+        });
     }
+    std::fs::create_dir_all(&run_dir).map_err(|e| RunError::RunDir {
+        path: run_dir.clone(),
+        why: e.to_string(),
+    })?;
     let _lock = lock(&run_dir)?;
-    let io = |e: std::io::Error| RunError::RunDir { path: run_dir.clone(), why: e.to_string() };
+    let io = |e: std::io::Error| RunError::RunDir {
+        path: run_dir.clone(),
+        why: e.to_string(),
+    };
     std::fs::write(run_dir.join(RESOLVED_CONFIG), pipeline.to_toml()).map_err(io)?;
     log::info!("run folder {}", run_dir.display());
-    log::info!("resolved pipeline (hash {}):\n{}", pipeline.hash(), pipeline.to_toml());
+    log::info!(
+        "resolved pipeline (hash {}):\n{}",
+        pipeline.hash(),
+        pipeline.to_toml()
+    );
 
     let first = opts.only.or(opts.from).unwrap_or(Stage::Ingest);
-    let last = opts.only.or(opts.until).or(pipeline.file.run.until).unwrap_or(Stage::Metrics);
+    let last = opts
+        .only
+        .or(opts.until)
+        .or(pipeline.file.run.until)
+        .unwrap_or(Stage::Metrics);
     let plan = RunPlan { first, last };
     let meta = RunMetadata {
         config_toml: pipeline.to_toml(),
@@ -146,10 +177,14 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
 
     // Restore: stages before `first` must be complete; from `first` on, --resume reuses
     // complete stages until the first one that is not.
+    let resuming = opts.resume && opts.from.is_none() && opts.only.is_none();
     let mut restored = Vec::new();
-    for stage in Stage::ALL.into_iter().filter(|s| s.is_preprocess() && *s <= last) {
+    for stage in Stage::ALL
+        .into_iter()
+        .filter(|s| s.is_preprocess() && *s <= last)
+    {
         let must = stage < first;
-        if !must && !(opts.resume && opts.from.is_none() && opts.only.is_none()) {
+        if !(must || resuming) {
             break;
         }
         let path = run_dir.join(stage.file_name());
@@ -171,10 +206,17 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
 
     world.run_schedule(Preprocess);
     check(&mut world)?;
-    let mut computed: Vec<Stage> =
-        Stage::ALL.into_iter().filter(|s| s.is_preprocess() && *s >= first && *s <= last && !restored.contains(s)).collect();
+    let mut computed: Vec<Stage> = Stage::ALL
+        .into_iter()
+        .filter(|s| s.is_preprocess() && *s >= first && *s <= last && !restored.contains(s))
+        .collect();
     if last.is_preprocess() {
-        return Ok(RunReport { run_dir, restored, computed, last });
+        return Ok(RunReport {
+            run_dir,
+            restored,
+            computed,
+            last,
+        });
     }
     let steps = pipeline.file.run.steps;
     let bar = progress_bar("train", Some(steps));
@@ -185,12 +227,26 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
         bar.inc(1);
     }
     bar.finish_and_clear();
-    computed.extend(Stage::ALL.into_iter().filter(|s| !s.is_preprocess() && *s <= last));
-    Ok(RunReport { run_dir, restored, computed, last })
+    computed.extend(
+        Stage::ALL
+            .into_iter()
+            .filter(|s| !s.is_preprocess() && *s <= last),
+    );
+    Ok(RunReport {
+        run_dir,
+        restored,
+        computed,
+        last,
+    })
 }
 
 /// Loads one complete stage file back into the world.
-fn restore(world: &mut bevy_ecs::world::World, stage: Stage, path: &Path, hash: Option<&str>) -> Result<(), ReadError> {
+fn restore(
+    world: &mut bevy_ecs::world::World,
+    stage: Stage,
+    path: &Path,
+    hash: Option<&str>,
+) -> Result<(), ReadError> {
     match stage {
         Stage::Ingest => {
             let record = read_stage_file(path, stage, hash)?;
@@ -203,7 +259,9 @@ fn restore(world: &mut bevy_ecs::world::World, stage: Stage, path: &Path, hash: 
             Ok(())
         }
         // Not implemented yet, so never written: nothing to restore.
-        _ => Err(ReadError::Missing { path: path.to_owned() }),
+        _ => Err(ReadError::Missing {
+            path: path.to_owned(),
+        }),
     }
 }
 
@@ -224,14 +282,32 @@ fn lock(dir: &Path) -> Result<File, RunError> {
         .create(true)
         .truncate(false)
         .open(&path)
-        .map_err(|e| RunError::RunDir { path: path.clone(), why: e.to_string() })?;
+        .map_err(|e| RunError::RunDir {
+            path: path.clone(),
+            why: e.to_string(),
+        })?;
     match file.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
-            let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_owned();
-            return Err(RunError::Locked { path, holder: if holder.is_empty() { "unknown".into() } else { holder } });
+            let holder = std::fs::read_to_string(&path)
+                .unwrap_or_default()
+                .trim()
+                .to_owned();
+            return Err(RunError::Locked {
+                path,
+                holder: if holder.is_empty() {
+                    "unknown".into()
+                } else {
+                    holder
+                },
+            });
         }
-        Err(std::fs::TryLockError::Error(e)) => return Err(RunError::RunDir { path, why: e.to_string() }),
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(RunError::RunDir {
+                path,
+                why: e.to_string(),
+            });
+        }
     }
     let mut f = &file;
     let _ = f.set_len(0);
@@ -241,10 +317,17 @@ fn lock(dir: &Path) -> Result<File, RunError> {
 
 /// `runs/<YYYYmmdd-HHMMSS>-<name>`, with a counter if that exists.
 fn new_run_dir(runs: &Path, name: &str) -> PathBuf {
-    let secs = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
     let t = secs % 86_400;
-    let id = format!("{y:04}{mo:02}{d:02}-{:02}{:02}{:02}-{name}", t / 3600, t / 60 % 60, t % 60);
+    let id = format!(
+        "{y:04}{mo:02}{d:02}-{:02}{:02}{:02}-{name}",
+        t / 3600,
+        t / 60 % 60,
+        t % 60
+    );
     let mut dir = runs.join(&id);
     let mut n = 2;
     while dir.exists() {
@@ -256,12 +339,20 @@ fn new_run_dir(runs: &Path, name: &str) -> PathBuf {
 
 /// The newest run folder of `name` under `runs`.
 fn latest_run(runs: &Path, name: &str) -> Result<PathBuf, RunError> {
-    let none = || RunError::RunDir { path: runs.to_owned(), why: format!("no run of `{name}` to resume; pass --run-dir") };
+    let none = || RunError::RunDir {
+        path: runs.to_owned(),
+        why: format!("no run of `{name}` to resume; pass --run-dir"),
+    };
     let entries = std::fs::read_dir(runs).map_err(|_| none())?;
     let suffix = format!("-{name}");
     let mut dirs: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains(&suffix)))
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.contains(&suffix))
+        })
         .collect();
     dirs.sort();
     dirs.pop().ok_or_else(none)

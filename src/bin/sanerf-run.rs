@@ -20,7 +20,12 @@ use sanerf::stages::Stage;
 /// `runs/<run-id>/NN_<stage>.mcap`; open them with `rerun` or Foxglove, or merge a run
 /// with `sanerf-replay`.
 #[derive(Parser, Debug)]
-#[command(version, about, long_about, after_help = "Exit codes: 0 success, 1 error, 2 usage.\nLogging: RUST_LOG=debug for more, RUST_LOG=warn for less.")]
+#[command(
+    version,
+    about,
+    long_about,
+    after_help = "Exit codes: 0 success, 1 error, 2 usage.\nLogging: RUST_LOG=debug for more, RUST_LOG=warn for less."
+)]
 struct Cli {
     /// The pipeline file (TOML, one section per stage; see pipelines/).
     pipeline: PathBuf,
@@ -63,9 +68,15 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).with_ansi(ansi).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(ansi)
+        .init();
     match run_cli(&cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -84,7 +95,8 @@ fn run_cli(cli: &Cli) -> anyhow::Result<()> {
         until: cli.until,
         only: cli.only,
     };
-    let report = run(&pipeline, &opts).with_context(|| format!("running {}", cli.pipeline.display()))?;
+    let report =
+        run(&pipeline, &opts).with_context(|| format!("running {}", cli.pipeline.display()))?;
     log::info!(
         "done: stages restored {:?}, computed {:?}, stopped after `{}`; run folder {}",
         report.restored.iter().map(|s| s.name()).collect::<Vec<_>>(),

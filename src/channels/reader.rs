@@ -41,7 +41,9 @@ pub enum ReadError {
         why: String,
     },
     /// The stage finished, but with another config.
-    #[error("{path}: stage `{stage}` was made with config {found}, the pipeline now hashes to {expected}")]
+    #[error(
+        "{path}: stage `{stage}` was made with config {found}, the pipeline now hashes to {expected}"
+    )]
     ConfigChanged {
         /// The file.
         path: PathBuf,
@@ -76,7 +78,8 @@ pub struct StageRecord {
 
 impl StageRecord {
     /// The messages on `topic`.
-    pub fn on<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a OwnedMessage> + 'a {
+    pub fn on(&self, topic: &str) -> impl Iterator<Item = &OwnedMessage> + use<'_> {
+        let topic = topic.to_owned();
         self.messages.iter().filter(move |m| m.topic == topic)
     }
 }
@@ -85,15 +88,77 @@ impl StageRecord {
 ///
 /// # Errors
 /// See [`ReadError`].
-pub fn read_stage_file(path: &Path, stage: Stage, expected_hash: Option<&str>) -> Result<StageRecord, ReadError> {
+pub fn read_stage_file(
+    path: &Path,
+    stage: Stage,
+    expected_hash: Option<&str>,
+) -> Result<StageRecord, ReadError> {
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(ReadError::Missing { path: path.to_owned() });
+            return Err(ReadError::Missing {
+                path: path.to_owned(),
+            });
         }
-        Err(source) => return Err(ReadError::Io { path: path.to_owned(), source }),
+        Err(source) => {
+            return Err(ReadError::Io {
+                path: path.to_owned(),
+                source,
+            });
+        }
     };
     read_stage(&bytes, path, stage, expected_hash)
+}
+
+/// Everything readable in a stage file, complete or not (for replay of crashed runs).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Scan {
+    /// Messages before the first StageEnd (or before the damage), in file order.
+    pub messages: Vec<OwnedMessage>,
+    /// The first StageEnd, if one was readable.
+    pub end: Option<StageEnd>,
+    /// Why the scan stopped early, if it did.
+    pub damage: Option<String>,
+}
+
+/// Scans the bytes of a stage file front to back, stopping at the first StageEnd or damaged record.
+pub fn scan(bytes: &[u8]) -> Scan {
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let mut out = Scan::default();
+    let stream = match mcap::MessageStream::new_with_options(bytes, options) {
+        Ok(s) => s,
+        Err(e) => {
+            out.damage = Some(e.to_string());
+            return out;
+        }
+    };
+    for item in stream {
+        let msg = match item {
+            Ok(m) => m,
+            Err(e) => {
+                out.damage = Some(e.to_string());
+                break;
+            }
+        };
+        if msg.channel.topic == STAGE_END_TOPIC {
+            match StageEnd::decode(msg.data.as_ref()) {
+                Ok(end) => out.end = Some(end),
+                Err(e) => out.damage = Some(format!("bad StageEnd: {e}")),
+            }
+            break;
+        }
+        out.messages.push(OwnedMessage {
+            topic: msg.channel.topic.clone(),
+            schema: msg
+                .channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
+            data: msg.data.into_owned(),
+        });
+    }
+    out
 }
 
 /// Reads `stage` from the bytes of a stage file, which may be truncated or damaged.
@@ -109,48 +174,41 @@ pub fn read_stage(
     stage: Stage,
     expected_hash: Option<&str>,
 ) -> Result<StageRecord, ReadError> {
-    let incomplete = |why: String| ReadError::Incomplete { path: path.to_owned(), stage: stage.name(), why };
-    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
-    let stream = mcap::MessageStream::new_with_options(bytes, options).map_err(|e| incomplete(e.to_string()))?;
-    let mut messages = Vec::new();
-    let mut stop = String::from("no StageEnd");
-    for item in stream {
-        let msg = match item {
-            Ok(m) => m,
-            Err(e) => {
-                stop = format!("no StageEnd before damage: {e}");
-                break;
-            }
-        };
-        if msg.channel.topic == STAGE_END_TOPIC {
-            let end = StageEnd::decode(msg.data.as_ref()).map_err(|e| incomplete(format!("bad StageEnd: {e}")))?;
-            if end.stage != stage.name() {
-                return Err(incomplete(format!("it holds stage `{}`", end.stage)));
-            }
-            if usize::try_from(end.message_count).ok() != Some(messages.len()) {
-                return Err(incomplete(format!(
-                    "StageEnd counts {} messages, the file has {}",
-                    end.message_count,
-                    messages.len()
-                )));
-            }
-            if let Some(expected) = expected_hash
-                && expected != end.config_hash
-            {
-                return Err(ReadError::ConfigChanged {
-                    path: path.to_owned(),
-                    stage: stage.name(),
-                    found: end.config_hash,
-                    expected: expected.to_owned(),
-                });
-            }
-            return Ok(StageRecord { messages, end });
-        }
-        messages.push(OwnedMessage {
-            topic: msg.channel.topic.clone(),
-            schema: msg.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-            data: msg.data.into_owned(),
+    let incomplete = |why: String| ReadError::Incomplete {
+        path: path.to_owned(),
+        stage: stage.name(),
+        why,
+    };
+    let Scan {
+        messages,
+        end,
+        damage,
+    } = scan(bytes);
+    let Some(end) = end else {
+        return Err(incomplete(damage.map_or_else(
+            || "no StageEnd".to_owned(),
+            |d| format!("no StageEnd before damage: {d}"),
+        )));
+    };
+    if end.stage != stage.name() {
+        return Err(incomplete(format!("it holds stage `{}`", end.stage)));
+    }
+    if usize::try_from(end.message_count).ok() != Some(messages.len()) {
+        return Err(incomplete(format!(
+            "StageEnd counts {} messages, the file has {}",
+            end.message_count,
+            messages.len()
+        )));
+    }
+    if let Some(expected) = expected_hash
+        && expected != end.config_hash
+    {
+        return Err(ReadError::ConfigChanged {
+            path: path.to_owned(),
+            stage: stage.name(),
+            found: end.config_hash,
+            expected: expected.to_owned(),
         });
     }
-    Err(incomplete(stop))
+    Ok(StageRecord { messages, end })
 }

@@ -4,12 +4,12 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Cursor, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use bevy_ecs::resource::Resource;
 
-use super::proto::StageEnd;
-use super::{Message, STAGE_END_TOPIC};
+use super::proto::{Scalar, StageEnd};
+use super::{Message, STAGE_END_TOPIC, STAGE_SECS_TOPIC};
 use crate::stages::Stage;
 
 /// Chunk size of the stage files: within DESIGN.md's 1-4 MiB.
@@ -79,12 +79,19 @@ pub struct McapLog {
 impl McapLog {
     /// A log writing into `target`.
     pub fn new(target: LogTarget, meta: RunMetadata) -> Self {
-        Self { target, meta, memory: BTreeMap::new() }
+        Self {
+            target,
+            meta,
+            memory: BTreeMap::new(),
+        }
     }
 
     /// The config hash recorded for `stage`.
     pub fn stage_hash(&self, stage: Stage) -> &str {
-        self.meta.stage_hashes.get(&stage).map_or("", String::as_str)
+        self.meta
+            .stage_hashes
+            .get(&stage)
+            .map_or("", String::as_str)
     }
 
     /// The path of `stage`'s file, when writing to a folder.
@@ -108,18 +115,28 @@ impl McapLog {
         let (path, sink, sync) = match &self.target {
             LogTarget::Dir(dir) => {
                 let path = dir.join(stage.file_name());
-                let io = |source| LogError::Io { path: path.clone(), source };
+                let io = |source| LogError::Io {
+                    path: path.clone(),
+                    source,
+                };
                 let file = File::create(&path).map_err(io)?;
                 let sync = file.try_clone().map_err(io)?;
                 (path, Sink::File(BufWriter::new(file)), Some(sync))
             }
-            LogTarget::Memory => (PathBuf::from(stage.file_name()), Sink::Memory(Cursor::new(Vec::new())), None),
+            LogTarget::Memory => (
+                PathBuf::from(stage.file_name()),
+                Sink::Memory(Cursor::new(Vec::new())),
+                None,
+            ),
         };
         let options = mcap::WriteOptions::new()
             .profile(PROFILE)
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(CHUNK_BYTES));
-        let writer = options.create(sink).map_err(|source| LogError::Mcap { path: path.clone(), source })?;
+        let writer = options.create(sink).map_err(|source| LogError::Mcap {
+            path: path.clone(),
+            source,
+        })?;
         let mut w = StageWriter {
             writer,
             path,
@@ -129,6 +146,7 @@ impl McapLog {
             schemas: BTreeMap::new(),
             channels: BTreeMap::new(),
             count: 0,
+            started: Instant::now(),
         };
         let meta = BTreeMap::from([
             ("stage".to_owned(), stage.name().to_owned()),
@@ -146,6 +164,8 @@ impl McapLog {
     /// # Errors
     /// When any of those writes fails; the stage is then not complete.
     pub fn end(&mut self, mut w: StageWriter, checkpoint: &str, step: u64) -> Result<(), LogError> {
+        let secs = w.started.elapsed().as_secs_f64();
+        w.write(STAGE_SECS_TOPIC, &Scalar { step, value: secs })?;
         let end = StageEnd {
             stage: w.stage.name().to_owned(),
             message_count: w.count,
@@ -166,18 +186,30 @@ impl McapLog {
         ]);
         w.metadata(&name, meta)?;
         let path = w.path.clone();
-        let mcap_err = |source| LogError::Mcap { path: path.clone(), source };
+        let mcap_err = |source| LogError::Mcap {
+            path: path.clone(),
+            source,
+        };
         w.writer.flush().map_err(mcap_err)?;
         if let Some(file) = &w.sync {
-            file.sync_data().map_err(|source| LogError::Io { path: path.clone(), source })?;
+            file.sync_data().map_err(|source| LogError::Io {
+                path: path.clone(),
+                source,
+            })?;
         }
         w.writer.finish().map_err(mcap_err)?;
         let stage = w.stage;
         match w.writer.into_inner() {
             Sink::File(mut f) => {
-                f.flush().map_err(|source| LogError::Io { path: path.clone(), source })?;
+                f.flush().map_err(|source| LogError::Io {
+                    path: path.clone(),
+                    source,
+                })?;
                 if let Some(file) = &w.sync {
-                    file.sync_data().map_err(|source| LogError::Io { path: path.clone(), source })?;
+                    file.sync_data().map_err(|source| LogError::Io {
+                        path: path.clone(),
+                        source,
+                    })?;
                 }
             }
             Sink::Memory(c) => {
@@ -198,11 +230,15 @@ pub struct StageWriter {
     schemas: BTreeMap<&'static str, u16>,
     channels: BTreeMap<String, u16>,
     count: u64,
+    started: Instant,
 }
 
 impl std::fmt::Debug for StageWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("StageWriter").field("path", &self.path).field("count", &self.count).finish_non_exhaustive()
+        f.debug_struct("StageWriter")
+            .field("path", &self.path)
+            .field("count", &self.count)
+            .finish_non_exhaustive()
     }
 }
 
@@ -218,11 +254,17 @@ impl StageWriter {
     /// When the message does not encode or the write fails.
     pub fn write<M: Message>(&mut self, topic: &str, msg: &M) -> Result<(), LogError> {
         let path = self.path.clone();
-        let mcap_err = |source| LogError::Mcap { path: path.clone(), source };
+        let mcap_err = |source| LogError::Mcap {
+            path: path.clone(),
+            source,
+        };
         let schema_id = match self.schemas.get(M::SCHEMA_NAME) {
             Some(&id) => id,
             None => {
-                let id = self.writer.add_schema(M::SCHEMA_NAME, "protobuf", &M::schema_data()).map_err(mcap_err)?;
+                let id = self
+                    .writer
+                    .add_schema(M::SCHEMA_NAME, "protobuf", &M::schema_data())
+                    .map_err(mcap_err)?;
                 self.schemas.insert(M::SCHEMA_NAME, id);
                 id
             }
@@ -230,7 +272,10 @@ impl StageWriter {
         let channel_id = match self.channels.get(topic) {
             Some(&id) => id,
             None => {
-                let id = self.writer.add_channel(schema_id, topic, "protobuf", &BTreeMap::new()).map_err(mcap_err)?;
+                let id = self
+                    .writer
+                    .add_channel(schema_id, topic, "protobuf", &BTreeMap::new())
+                    .map_err(mcap_err)?;
                 self.channels.insert(topic.to_owned(), id);
                 id
             }
@@ -248,14 +293,24 @@ impl StageWriter {
             log_time: now,
             publish_time: now,
         };
-        self.writer.write_to_known_channel(&header, &data).map_err(mcap_err)?;
+        self.writer
+            .write_to_known_channel(&header, &data)
+            .map_err(mcap_err)?;
         self.count += 1;
         Ok(())
     }
 
     fn metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<(), LogError> {
-        let record = mcap::records::Metadata { name: name.to_owned(), metadata };
-        self.writer.write_metadata(&record).map_err(|source| LogError::Mcap { path: self.path.clone(), source })
+        let record = mcap::records::Metadata {
+            name: name.to_owned(),
+            metadata,
+        };
+        self.writer
+            .write_metadata(&record)
+            .map_err(|source| LogError::Mcap {
+                path: self.path.clone(),
+                source,
+            })
     }
 }
 

@@ -6,14 +6,18 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::{Frame, FormatError, read_text};
+use super::{FormatError, Frame, read_text};
 use crate::geom::{Pinhole, world_from_colmap};
 
 /// The folder holding the model: `sparse/0`, `sparse` or `root` itself.
 pub(super) fn model_dir(root: &Path) -> Option<PathBuf> {
-    [root.join("sparse/0"), root.join("sparse"), root.to_owned()].into_iter().find(|d| {
-        ["cameras.bin", "cameras.txt"].iter().any(|f| d.join(f).is_file())
-    })
+    [root.join("sparse/0"), root.join("sparse"), root.to_owned()]
+        .into_iter()
+        .find(|d| {
+            ["cameras.bin", "cameras.txt"]
+                .iter()
+                .any(|f| d.join(f).is_file())
+        })
 }
 
 struct Image {
@@ -25,18 +29,33 @@ struct Image {
 
 pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError> {
     let Some(dir) = model_dir(root) else {
-        return Err(FormatError::invalid(root, "no COLMAP model (cameras.bin or cameras.txt) in sparse/0, sparse or the folder"));
+        return Err(FormatError::invalid(
+            root,
+            "no COLMAP model (cameras.bin or cameras.txt) in sparse/0, sparse or the folder",
+        ));
     };
     let (cameras, mut list) = if dir.join("cameras.bin").is_file() {
-        (read_cameras_bin(&dir.join("cameras.bin"))?, read_images_bin(&dir.join("images.bin"))?)
+        (
+            read_cameras_bin(&dir.join("cameras.bin"))?,
+            read_images_bin(&dir.join("images.bin"))?,
+        )
     } else {
-        (read_cameras_txt(&dir.join("cameras.txt"))?, read_images_txt(&dir.join("images.txt"))?)
+        (
+            read_cameras_txt(&dir.join("cameras.txt"))?,
+            read_images_txt(&dir.join("images.txt"))?,
+        )
     };
     list.sort_by(|a, b| a.name.cmp(&b.name));
     list.into_iter()
         .map(|img| {
             let Some(cam) = cameras.get(&img.camera_id) else {
-                return Err(FormatError::invalid(&dir, format!("image {} uses camera {}, which cameras has not", img.name, img.camera_id)));
+                return Err(FormatError::invalid(
+                    &dir,
+                    format!(
+                        "image {} uses camera {}, which cameras has not",
+                        img.name, img.camera_id
+                    ),
+                ));
             };
             Ok(Frame {
                 path: images.join(&img.name),
@@ -48,19 +67,38 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
 }
 
 /// Number of parameters of each supported COLMAP camera model, by name and by binary id.
-const MODELS: &[(&str, i32, usize)] =
-    &[("SIMPLE_PINHOLE", 0, 3), ("PINHOLE", 1, 4), ("SIMPLE_RADIAL", 2, 4), ("RADIAL", 3, 5), ("OPENCV", 4, 8)];
+const MODELS: &[(&str, i32, usize)] = &[
+    ("SIMPLE_PINHOLE", 0, 3),
+    ("PINHOLE", 1, 4),
+    ("SIMPLE_RADIAL", 2, 4),
+    ("RADIAL", 3, 5),
+    ("OPENCV", 4, 8),
+];
 
 /// Intrinsics of a COLMAP camera model from its parameters.
-fn pinhole(model: &str, width: u32, height: u32, p: &[f64], path: &Path) -> Result<Pinhole, FormatError> {
+fn pinhole(
+    model: &str,
+    width: u32,
+    height: u32,
+    p: &[f64],
+    path: &Path,
+) -> Result<Pinhole, FormatError> {
     let Some(&(_, _, n)) = MODELS.iter().find(|m| m.0 == model) else {
         return Err(FormatError::invalid(
             path,
-            format!("camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV are)"),
+            format!(
+                "camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV are)"
+            ),
         ));
     };
     if p.len() != n {
-        return Err(FormatError::invalid(path, format!("camera model {model} takes {n} parameters, found {}", p.len())));
+        return Err(FormatError::invalid(
+            path,
+            format!(
+                "camera model {model} takes {n} parameters, found {}",
+                p.len()
+            ),
+        ));
     }
     let (fx, fy, cx, cy, distortion) = match model {
         "SIMPLE_PINHOLE" => (p[0], p[0], p[1], p[2], vec![]),
@@ -71,9 +109,20 @@ fn pinhole(model: &str, width: u32, height: u32, p: &[f64], path: &Path) -> Resu
     };
     let finite = p.iter().all(|v| v.is_finite());
     if !(finite && fx > 0.0 && fy > 0.0 && width > 0 && height > 0) {
-        return Err(FormatError::invalid(path, format!("camera {model} {width}x{height} has invalid parameters {p:?}")));
+        return Err(FormatError::invalid(
+            path,
+            format!("camera {model} {width}x{height} has invalid parameters {p:?}"),
+        ));
     }
-    Ok(Pinhole { fx, fy, cx: cx - 0.5, cy: cy - 0.5, width, height, distortion })
+    Ok(Pinhole {
+        fx,
+        fy,
+        cx: cx - 0.5,
+        cy: cy - 0.5,
+        width,
+        height,
+        distortion,
+    })
 }
 
 fn read_cameras_txt(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> {
@@ -82,11 +131,17 @@ fn read_cameras_txt(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> 
     for (n, line) in data_lines(&text) {
         let bad = |why: &str| FormatError::invalid(path, format!("line {n}: {why}"));
         let f: Vec<&str> = line.split_whitespace().collect();
-        let [id, model, w, h, params @ ..] = &f[..] else { return Err(bad("expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS")) };
+        let [id, model, w, h, params @ ..] = &f[..] else {
+            return Err(bad("expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS"));
+        };
         let id: u32 = id.parse().map_err(|_| bad("bad camera id"))?;
         let w: u32 = w.parse().map_err(|_| bad("bad width"))?;
         let h: u32 = h.parse().map_err(|_| bad("bad height"))?;
-        let params: Vec<f64> = params.iter().map(|v| v.parse()).collect::<Result<_, _>>().map_err(|_| bad("bad parameter"))?;
+        let params: Vec<f64> = params
+            .iter()
+            .map(|v| v.parse())
+            .collect::<Result<_, _>>()
+            .map_err(|_| bad("bad parameter"))?;
         let cam = pinhole(model, w, h, &params, path).map_err(|e| bad(&e.to_string()))?;
         cameras.insert(id, cam);
     }
@@ -98,7 +153,10 @@ fn read_images_txt(path: &Path) -> Result<Vec<Image>, FormatError> {
     let mut images = Vec::new();
     // Each image takes two lines; the second (its 2-D points) may be empty, so
     // comments are skipped but blank lines are not.
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.starts_with('#'));
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.starts_with('#'));
     while let Some((n, line)) = lines.next() {
         if line.trim().is_empty() {
             continue;
@@ -108,7 +166,12 @@ fn read_images_txt(path: &Path) -> Result<Vec<Image>, FormatError> {
         let [_, qw, qx, qy, qz, tx, ty, tz, cam, name @ ..] = &f[..] else {
             return Err(bad("expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"));
         };
-        let num = |s: &str| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad("bad number"));
+        let num = |s: &str| {
+            s.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad("bad number"))
+        };
         images.push(Image {
             qvec: [num(qw)?, num(qx)?, num(qy)?, num(qz)?],
             tvec: [num(tx)?, num(ty)?, num(tz)?],
@@ -121,7 +184,10 @@ fn read_images_txt(path: &Path) -> Result<Vec<Image>, FormatError> {
 }
 
 fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.trim()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
 }
 
 /// A cursor over a binary COLMAP file that names the file in every error.
@@ -135,7 +201,10 @@ impl Bin<'_> {
     fn take(&mut self, n: usize) -> Result<&[u8], FormatError> {
         let end = self.at.checked_add(n).filter(|e| *e <= self.bytes.len());
         let Some(end) = end else {
-            return Err(FormatError::invalid(self.path, format!("truncated at byte {}", self.at)));
+            return Err(FormatError::invalid(
+                self.path,
+                format!("truncated at byte {}", self.at),
+            ));
         };
         let out = &self.bytes[self.at..end];
         self.at = end;
@@ -143,7 +212,9 @@ impl Bin<'_> {
     }
     fn u64(&mut self) -> Result<u64, FormatError> {
         let b = self.take(8)?;
-        Ok(u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
+        Ok(u64::from_le_bytes([
+            b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7],
+        ]))
     }
     fn u32(&mut self) -> Result<u32, FormatError> {
         let b = self.take(4)?;
@@ -157,7 +228,10 @@ impl Bin<'_> {
         let n = self.u64()?;
         let left = (self.bytes.len() - self.at) as u64;
         if n.saturating_mul(min_bytes as u64) > left {
-            return Err(FormatError::invalid(self.path, format!("count {n} at byte {} exceeds the file", self.at - 8)));
+            return Err(FormatError::invalid(
+                self.path,
+                format!("count {n} at byte {} exceeds the file", self.at - 8),
+            ));
         }
         Ok(n as usize)
     }
@@ -169,16 +243,25 @@ fn read_bin(path: &Path) -> Result<Vec<u8>, FormatError> {
 
 fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> {
     let bytes = read_bin(path)?;
-    let mut b = Bin { bytes: &bytes, at: 0, path };
+    let mut b = Bin {
+        bytes: &bytes,
+        at: 0,
+        path,
+    };
     let mut cameras = BTreeMap::new();
     for _ in 0..b.count(24)? {
         let id = b.u32()?;
         let model_id = b.u32()? as i32;
         let Some(&(model, _, n)) = MODELS.iter().find(|m| m.1 == model_id) else {
-            return Err(FormatError::invalid(path, format!("camera {id}: model id {model_id} is not supported")));
+            return Err(FormatError::invalid(
+                path,
+                format!("camera {id}: model id {model_id} is not supported"),
+            ));
         };
-        let w = u32::try_from(b.u64()?).map_err(|_| FormatError::invalid(path, "width too large"))?;
-        let h = u32::try_from(b.u64()?).map_err(|_| FormatError::invalid(path, "height too large"))?;
+        let w =
+            u32::try_from(b.u64()?).map_err(|_| FormatError::invalid(path, "width too large"))?;
+        let h =
+            u32::try_from(b.u64()?).map_err(|_| FormatError::invalid(path, "height too large"))?;
         let params: Vec<f64> = (0..n).map(|_| b.f64()).collect::<Result<_, _>>()?;
         cameras.insert(id, pinhole(model, w, h, &params, path)?);
     }
@@ -187,25 +270,38 @@ fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> 
 
 fn read_images_bin(path: &Path) -> Result<Vec<Image>, FormatError> {
     let bytes = read_bin(path)?;
-    let mut b = Bin { bytes: &bytes, at: 0, path };
+    let mut b = Bin {
+        bytes: &bytes,
+        at: 0,
+        path,
+    };
     let mut images = Vec::new();
     for _ in 0..b.count(73)? {
         let _id = b.u32()?;
         let qvec = [b.f64()?, b.f64()?, b.f64()?, b.f64()?];
         let tvec = [b.f64()?, b.f64()?, b.f64()?];
         if qvec.iter().chain(&tvec).any(|v| !v.is_finite()) {
-            return Err(FormatError::invalid(path, format!("non-finite pose at byte {}", b.at)));
+            return Err(FormatError::invalid(
+                path,
+                format!("non-finite pose at byte {}", b.at),
+            ));
         }
         let camera_id = b.u32()?;
         let rest = &b.bytes[b.at..];
         let Some(len) = rest.iter().position(|&c| c == 0) else {
             return Err(FormatError::invalid(path, "unterminated image name"));
         };
-        let name = String::from_utf8(rest[..len].to_vec()).map_err(|_| FormatError::invalid(path, "image name is not UTF-8"))?;
+        let name = String::from_utf8(rest[..len].to_vec())
+            .map_err(|_| FormatError::invalid(path, "image name is not UTF-8"))?;
         b.at += len + 1;
         let points = b.count(24)?;
         b.take(points * 24)?;
-        images.push(Image { qvec, tvec, camera_id, name });
+        images.push(Image {
+            qvec,
+            tvec,
+            camera_id,
+            name,
+        });
     }
     Ok(images)
 }

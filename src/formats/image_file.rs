@@ -39,13 +39,22 @@ pub fn decode(bytes: &[u8], path: &Path, alpha: AlphaMode) -> Result<Decoded, Fo
     if bytes.is_empty() {
         return Err(FormatError::invalid(path, "the file is empty (0 bytes)"));
     }
-    let bad = |e: image::ImageError| FormatError::invalid(path, format!("cannot decode the image: {e}"));
-    let reader = image::ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| FormatError::io(path, e))?;
+    let bad =
+        |e: image::ImageError| FormatError::invalid(path, format!("cannot decode the image: {e}"));
+    let reader = image::ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| FormatError::io(path, e))?;
     let Some(format) = reader.format() else {
-        return Err(FormatError::invalid(path, "not a JPEG or PNG image (unrecognised content)"));
+        return Err(FormatError::invalid(
+            path,
+            "not a JPEG or PNG image (unrecognised content)",
+        ));
     };
     if !matches!(format, image::ImageFormat::Jpeg | image::ImageFormat::Png) {
-        return Err(FormatError::invalid(path, format!("{format:?} images are not supported (JPEG and PNG are)")));
+        return Err(FormatError::invalid(
+            path,
+            format!("{format:?} images are not supported (JPEG and PNG are)"),
+        ));
     }
     let mut decoder = reader.into_decoder().map_err(bad)?;
     let orientation = decoder.orientation().map_err(bad)?;
@@ -91,22 +100,30 @@ mod tests {
 
     fn png(img: &DynamicImage) -> Vec<u8> {
         let mut out = Vec::new();
-        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
         out
     }
 
     #[test]
     fn sixteen_bit_grey_becomes_rgb8() -> Result<(), Box<dyn std::error::Error>> {
-        let img = DynamicImage::ImageLuma16(image::ImageBuffer::from_fn(3, 2, |x, _| image::Luma([(x as u16) * 32768])));
+        let img = DynamicImage::ImageLuma16(image::ImageBuffer::from_fn(3, 2, |x, _| {
+            image::Luma([[0u16, 32_896, 65_535][x as usize]])
+        }));
         let d = decode(&png(&img), Path::new("g16.png"), AlphaMode::White)?;
         assert_eq!(d.rgb.get_pixel(0, 0).0, [0, 0, 0]);
         assert_eq!(d.rgb.get_pixel(1, 0).0, [128, 128, 128]);
+        assert_eq!(d.rgb.get_pixel(2, 1).0, [255, 255, 255]);
         Ok(())
     }
 
     #[test]
     fn alpha_composites_over_white() -> Result<(), Box<dyn std::error::Error>> {
-        let img = DynamicImage::ImageRgba8(image::ImageBuffer::from_pixel(2, 2, image::Rgba([0, 0, 0, 0])));
+        let img = DynamicImage::ImageRgba8(image::ImageBuffer::from_pixel(
+            2,
+            2,
+            image::Rgba([0, 0, 0, 0]),
+        ));
         let d = decode(&png(&img), Path::new("a.png"), AlphaMode::White)?;
         assert_eq!(d.rgb.get_pixel(1, 1).0, [255, 255, 255]);
         let d = decode(&png(&img), Path::new("a.png"), AlphaMode::Ignore)?;

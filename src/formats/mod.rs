@@ -100,10 +100,16 @@ pub enum FormatError {
 
 impl FormatError {
     pub(crate) fn invalid(path: &Path, why: impl Into<String>) -> Self {
-        Self::Invalid { path: path.to_owned(), why: why.into() }
+        Self::Invalid {
+            path: path.to_owned(),
+            why: why.into(),
+        }
     }
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_owned(), source }
+        Self::Io {
+            path: path.to_owned(),
+            source,
+        }
     }
 }
 
@@ -112,19 +118,31 @@ impl FormatError {
 ///
 /// # Errors
 /// When the folder or a scene file is missing or malformed, or the scene has no images.
-pub fn read_scene(root: &Path, format: SceneFormat, images_dir: Option<&Path>) -> Result<Scene, FormatError> {
+pub fn read_scene(
+    root: &Path,
+    format: SceneFormat,
+    images_dir: Option<&Path>,
+) -> Result<Scene, FormatError> {
     let meta = std::fs::metadata(root).map_err(|e| FormatError::io(root, e))?;
     if !meta.is_dir() {
         return Err(FormatError::invalid(root, "is not a folder"));
     }
-    let format = if format == SceneFormat::Auto { detect(root) } else { format };
+    let format = if format == SceneFormat::Auto {
+        detect(root)
+    } else {
+        format
+    };
     let image_folder = |default: &str| root.join(images_dir.unwrap_or(Path::new(default)));
     let frames = match format {
         SceneFormat::Auto | SceneFormat::Images => {
             let dir = images_dir.map_or_else(|| root.to_owned(), |d| root.join(d));
             list_images(&dir)?
                 .into_iter()
-                .map(|path| Frame { path, intrinsics: None, world_from_camera: None })
+                .map(|path| Frame {
+                    path,
+                    intrinsics: None,
+                    world_from_camera: None,
+                })
                 .collect()
         }
         SceneFormat::Llff => llff::read(root, &image_folder("images"))?,
@@ -133,9 +151,16 @@ pub fn read_scene(root: &Path, format: SceneFormat, images_dir: Option<&Path>) -
         SceneFormat::PosesJson => poses_json::read(&root.join("poses.json"))?,
     };
     if frames.is_empty() {
-        return Err(FormatError::invalid(root, format!("the {} scene has no images", format.name())));
+        return Err(FormatError::invalid(
+            root,
+            format!("the {} scene has no images", format.name()),
+        ));
     }
-    Ok(Scene { format, root: root.to_owned(), frames })
+    Ok(Scene {
+        format,
+        root: root.to_owned(),
+        frames,
+    })
 }
 
 /// The format of the scene at `root`, from the files it has.
@@ -180,5 +205,6 @@ fn read_text(path: &Path) -> Result<String, FormatError> {
 }
 
 fn read_json(path: &Path) -> Result<serde_json::Value, FormatError> {
-    serde_json::from_str(&read_text(path)?).map_err(|e| FormatError::invalid(path, format!("not valid JSON: {e}")))
+    serde_json::from_str(&read_text(path)?)
+        .map_err(|e| FormatError::invalid(path, format!("not valid JSON: {e}")))
 }

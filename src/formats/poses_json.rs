@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::{Frame, FormatError, read_json};
+use super::{FormatError, Frame, read_json};
 use crate::geom::{Pinhole, affine_from_rows};
 
 pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
@@ -20,28 +20,57 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
         .map(|(i, f)| {
             let bad = |why: String| FormatError::invalid(path, format!("frames[{i}]: {why}"));
             let num = |key: &str| {
-                f.get(key).and_then(Value::as_f64).filter(|v| v.is_finite()).ok_or_else(|| bad(format!("`{key}` is missing or not a number")))
+                f.get(key)
+                    .and_then(Value::as_f64)
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| bad(format!("`{key}` is missing or not a number")))
             };
-            let file = f.get("file").and_then(Value::as_str).ok_or_else(|| bad("`file` is missing".into()))?;
-            let c2w = f.get("c2w").and_then(Value::as_array).filter(|r| r.len() == 3).ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
+            let file = f
+                .get("file")
+                .and_then(Value::as_str)
+                .ok_or_else(|| bad("`file` is missing".into()))?;
+            let c2w = f
+                .get("c2w")
+                .and_then(Value::as_array)
+                .filter(|r| r.len() == 3)
+                .ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
             let mut rows = [[0.0; 4]; 3];
             for (r, row) in rows.iter_mut().enumerate() {
-                let vals = c2w[r].as_array().filter(|v| v.len() == 4).ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
+                let vals = c2w[r]
+                    .as_array()
+                    .filter(|v| v.len() == 4)
+                    .ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
                 for (c, v) in vals.iter().enumerate() {
-                    row[c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| bad(format!("c2w[{r}][{c}] is not a number")))?;
+                    row[c] = v
+                        .as_f64()
+                        .filter(|x| x.is_finite())
+                        .ok_or_else(|| bad(format!("c2w[{r}][{c}] is not a number")))?;
                 }
             }
             let (width, height) = (num("width")?, num("height")?);
-            if width < 1.0 || height < 1.0 || width > f64::from(u32::MAX) || height > f64::from(u32::MAX) {
+            if width < 1.0
+                || height < 1.0
+                || width > f64::from(u32::MAX)
+                || height > f64::from(u32::MAX)
+            {
                 return Err(bad(format!("size {width}x{height} is invalid")));
             }
             let (fx, fy) = (num("fx")?, num("fy")?);
             if fx <= 0.0 || fy <= 0.0 {
                 return Err(bad(format!("focal lengths {fx}, {fy} must be > 0")));
             }
-            let k = |key: &str| f.get("distortion").and_then(|d| d.get(key)).and_then(Value::as_f64).unwrap_or(0.0);
+            let k = |key: &str| {
+                f.get("distortion")
+                    .and_then(|d| d.get(key))
+                    .and_then(Value::as_f64)
+                    .unwrap_or(0.0)
+            };
             let distortion = [k("k1"), k("k2"), k("p1"), k("p2"), k("k3")];
-            let distortion = if distortion.iter().all(|v| *v == 0.0) { Vec::new() } else { distortion.to_vec() };
+            let distortion = if distortion.iter().all(|v| *v == 0.0) {
+                Vec::new()
+            } else {
+                distortion.to_vec()
+            };
             Ok(Frame {
                 path: root.join(file),
                 intrinsics: Some(Pinhole {

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::{Frame, FormatError, IMAGE_EXTENSIONS, read_json};
+use super::{FormatError, Frame, IMAGE_EXTENSIONS, read_json};
 use crate::geom::{Pinhole, affine_from_rows, opencv_from_opengl};
 
 pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
@@ -24,17 +24,24 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
             let Some(file) = frame.get("file_path").and_then(Value::as_str) else {
                 return Err(bad("no `file_path`".into()));
             };
-            let image = resolve_image(root, file).ok_or_else(|| bad(format!("image {file} not found")))?;
-            let m = frame.get("transform_matrix").and_then(Value::as_array).ok_or_else(|| bad("no `transform_matrix`".into()))?;
+            let image =
+                resolve_image(root, file).ok_or_else(|| bad(format!("image {file} not found")))?;
+            let m = frame
+                .get("transform_matrix")
+                .and_then(Value::as_array)
+                .ok_or_else(|| bad("no `transform_matrix`".into()))?;
             let mut rows = [[0.0; 4]; 3];
             for (r, row) in rows.iter_mut().enumerate() {
                 let vals = m.get(r).and_then(Value::as_array).filter(|v| v.len() == 4);
-                let vals = vals.ok_or_else(|| bad("`transform_matrix` must be 4x4 (or 3x4) numbers".into()))?;
+                let vals = vals
+                    .ok_or_else(|| bad("`transform_matrix` must be 4x4 (or 3x4) numbers".into()))?;
                 for (c, v) in vals.iter().enumerate() {
-                    row[c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| bad(format!("transform_matrix[{r}][{c}] is not a number")))?;
+                    row[c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+                        bad(format!("transform_matrix[{r}][{c}] is not a number"))
+                    })?;
                 }
             }
-            let intrinsics = intrinsics(&json, frame, &image).map_err(|why| bad(why))?;
+            let intrinsics = intrinsics(&json, frame, &image).map_err(bad)?;
             Ok(Frame {
                 path: image,
                 intrinsics: Some(intrinsics),
@@ -50,14 +57,23 @@ fn resolve_image(root: &Path, file: &str) -> Option<std::path::PathBuf> {
     if direct.is_file() {
         return Some(direct);
     }
-    IMAGE_EXTENSIONS.iter().map(|e| root.join(format!("{file}.{e}"))).find(|p| p.is_file())
+    IMAGE_EXTENSIONS
+        .iter()
+        .map(|e| root.join(format!("{file}.{e}")))
+        .find(|p| p.is_file())
 }
 
 fn intrinsics(top: &Value, frame: &Value, image: &Path) -> Result<Pinhole, String> {
-    let get = |key: &str| frame.get(key).or_else(|| top.get(key)).and_then(Value::as_f64);
+    let get = |key: &str| {
+        frame
+            .get(key)
+            .or_else(|| top.get(key))
+            .and_then(Value::as_f64)
+    };
     let (w, h) = match (get("w"), get("h")) {
         (Some(w), Some(h)) => (w as u32, h as u32),
-        _ => image::image_dimensions(image).map_err(|e| format!("cannot read the size of {}: {e}", image.display()))?,
+        _ => image::image_dimensions(image)
+            .map_err(|e| format!("cannot read the size of {}: {e}", image.display()))?,
     };
     let fx = match (get("fl_x"), get("camera_angle_x")) {
         (Some(f), _) => f,
@@ -73,9 +89,21 @@ fn intrinsics(top: &Value, frame: &Value, image: &Path) -> Result<Pinhole, Strin
     let cy = get("cy").unwrap_or(f64::from(h) / 2.0) - 0.5;
     let k = |key: &str| get(key).unwrap_or(0.0);
     let distortion = [k("k1"), k("k2"), k("p1"), k("p2"), k("k3")];
-    let distortion = if distortion.iter().all(|v| *v == 0.0) { Vec::new() } else { distortion.to_vec() };
+    let distortion = if distortion.iter().all(|v| *v == 0.0) {
+        Vec::new()
+    } else {
+        distortion.to_vec()
+    };
     if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && w > 0 && h > 0) {
         return Err(format!("invalid intrinsics fx {fx} fy {fy} size {w}x{h}"));
     }
-    Ok(Pinhole { fx, fy, cx, cy, width: w, height: h, distortion })
+    Ok(Pinhole {
+        fx,
+        fy,
+        cx,
+        cy,
+        width: w,
+        height: h,
+        distortion,
+    })
 }

@@ -155,7 +155,10 @@ mod tests {
     fn colmap_pose_inverts() {
         let pose = world_from_colmap([1.0, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0]);
         // camera_from_world translation t means the centre is -R^T t.
-        assert!(pose.translation.abs_diff_eq(DVec3::new(-1.0, -2.0, -3.0), 1e-12));
+        assert!(
+            pose.translation
+                .abs_diff_eq(DVec3::new(-1.0, -2.0, -3.0), 1e-12)
+        );
     }
 
     #[test]

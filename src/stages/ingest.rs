@@ -12,7 +12,9 @@
 
 use std::path::{Path, PathBuf};
 
-use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource, not, resource_exists};
+use bevy_ecs::prelude::{
+    Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource, not, resource_exists,
+};
 use bevy_ecs::schedule::Schedule;
 use glam::DAffine3;
 use prost::Message as _;
@@ -109,25 +111,37 @@ impl IngestConfig {
             if let Some(v) = v
                 && !(1..=65_535).contains(&v)
             {
-                return Err((key.into(), format!("must be a number of pixels in 1..=65535, got {v}")));
+                return Err((
+                    key.into(),
+                    format!("must be a number of pixels in 1..=65535, got {v}"),
+                ));
             }
         }
         for (key, v) in [("ingest.fx", self.fx), ("ingest.fy", self.fy)] {
             if let Some(v) = v
                 && !(v.is_finite() && v > 0.0)
             {
-                return Err((key.into(), format!("must be a focal length > 0 in pixels, got {v}")));
+                return Err((
+                    key.into(),
+                    format!("must be a focal length > 0 in pixels, got {v}"),
+                ));
             }
         }
         for (key, v) in [("ingest.cx", self.cx), ("ingest.cy", self.cy)] {
             if let Some(v) = v
                 && !v.is_finite()
             {
-                return Err((key.into(), format!("must be a finite number of pixels, got {v}")));
+                return Err((
+                    key.into(),
+                    format!("must be a finite number of pixels, got {v}"),
+                ));
             }
         }
         if self.intrinsics == IntrinsicsSource::Config && self.fx.is_none() {
-            return Err(("ingest.fx".into(), "is required when ingest.intrinsics = \"config\"".into()));
+            return Err((
+                "ingest.fx".into(),
+                "is required when ingest.intrinsics = \"config\"".into(),
+            ));
         }
         Ok(())
     }
@@ -140,7 +154,9 @@ pub enum IngestError {
     #[error(transparent)]
     Format(#[from] FormatError),
     /// Images differ in size and no training resolution is set.
-    #[error("{path}: image is {got_w}x{got_h}, the first image is {want_w}x{want_h}; set ingest.width/height to resize, or ingest.allow_mixed_sizes = true")]
+    #[error(
+        "{path}: image is {got_w}x{got_h}, the first image is {want_w}x{want_h}; set ingest.width/height to resize, or ingest.allow_mixed_sizes = true"
+    )]
     MixedSizes {
         /// The odd image.
         path: PathBuf,
@@ -192,15 +208,23 @@ pub struct Split {
 impl Split {
     /// Every `every`-th view is a test view; `every == 0` gives none.
     pub fn every(n: usize, every: u32) -> Self {
-        Self { is_test: (0..n).map(|i| every > 0 && i % every as usize == 0).collect() }
+        Self {
+            is_test: (0..n)
+                .map(|i| every > 0 && i % every as usize == 0)
+                .collect(),
+        }
     }
     /// Indices of the training views.
     pub fn train(&self) -> Vec<usize> {
-        (0..self.is_test.len()).filter(|&i| !self.is_test[i]).collect()
+        (0..self.is_test.len())
+            .filter(|&i| !self.is_test[i])
+            .collect()
     }
     /// Indices of the test views.
     pub fn test(&self) -> Vec<usize> {
-        (0..self.is_test.len()).filter(|&i| self.is_test[i]).collect()
+        (0..self.is_test.len())
+            .filter(|&i| self.is_test[i])
+            .collect()
     }
 }
 
@@ -227,7 +251,10 @@ pub struct IngestOutput {
 ///
 /// # Errors
 /// [`IngestError`] naming the first bad file.
-pub fn ingest(cfg: &IngestConfig, progress: &(dyn Fn() + Sync)) -> Result<IngestOutput, IngestError> {
+pub fn ingest(
+    cfg: &IngestConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<IngestOutput, IngestError> {
     let scene = read_scene(&cfg.path, cfg.format, cfg.images_dir.as_deref())?;
     let decoded: Vec<(Vec<u8>, crate::formats::image_file::Decoded)> = scene
         .frames
@@ -266,7 +293,14 @@ pub fn ingest(cfg: &IngestConfig, progress: &(dyn Fn() + Sync)) -> Result<Ingest
                 want_h: first_h,
             });
         }
-        let (cam, source) = source_intrinsics(cfg, frame.intrinsics.as_ref(), d.exif_focal_px, w, h, &frame.path)?;
+        let (cam, source) = source_intrinsics(
+            cfg,
+            frame.intrinsics.as_ref(),
+            d.exif_focal_px,
+            w,
+            h,
+            &frame.path,
+        )?;
         let (tw, th) = target(w, h);
         let rgb = if (tw, th) == (w, h) {
             d.rgb.clone()
@@ -274,10 +308,19 @@ pub fn ingest(cfg: &IngestConfig, progress: &(dyn Fn() + Sync)) -> Result<Ingest
             image::imageops::resize(&d.rgb, tw, th, image::imageops::FilterType::Lanczos3)
         };
         intrinsics.push(cam.resized(tw, th));
-        images.push(TrainImage { width: tw, height: th, rgb: rgb.into_raw() });
+        images.push(TrainImage {
+            width: tw,
+            height: th,
+            rgb: rgb.into_raw(),
+        });
         entries.push(ImageEntry {
             index: i as u32,
-            file: frame.path.strip_prefix(&scene.root).unwrap_or(&frame.path).display().to_string(),
+            file: frame
+                .path
+                .strip_prefix(&scene.root)
+                .unwrap_or(&frame.path)
+                .display()
+                .to_string(),
             file_bytes: bytes.len() as u64,
             sha256: hex(&Sha256::digest(bytes)),
             source_width: w,
@@ -285,7 +328,10 @@ pub fn ingest(cfg: &IngestConfig, progress: &(dyn Fn() + Sync)) -> Result<Ingest
             width: tw,
             height: th,
             split: if split.is_test[i] { "test" } else { "train" }.to_owned(),
-            reference_world_from_camera: frame.world_from_camera.map(|p| rows_from_affine(&p).to_vec()).unwrap_or_default(),
+            reference_world_from_camera: frame
+                .world_from_camera
+                .map(|p| rows_from_affine(&p).to_vec())
+                .unwrap_or_default(),
             intrinsics_source: source.to_owned(),
         });
     }
@@ -313,7 +359,15 @@ fn source_intrinsics(
     h: u32,
     path: &Path,
 ) -> Result<(Pinhole, &'static str), IngestError> {
-    let from_file = || file.map(|k| if (k.width, k.height) == (w, h) { k.clone() } else { k.resized(w, h) });
+    let from_file = || {
+        file.map(|k| {
+            if (k.width, k.height) == (w, h) {
+                k.clone()
+            } else {
+                k.resized(w, h)
+            }
+        })
+    };
     let from_exif = || exif_focal_px.map(|f| Pinhole::centred(f, w, h));
     let from_config = || {
         cfg.fx.map(|fx| {
@@ -324,7 +378,10 @@ fn source_intrinsics(
             k
         })
     };
-    let none = |why: &str| IngestError::NoIntrinsics { path: path.to_owned(), why: why.to_owned() };
+    let none = |why: &str| IngestError::NoIntrinsics {
+        path: path.to_owned(),
+        why: why.to_owned(),
+    };
     match cfg.intrinsics {
         IntrinsicsSource::File => from_file()
             .map(|k| (k, "file"))
@@ -371,10 +428,16 @@ pub fn write_messages(out: &IngestOutput, w: &mut StageWriter) -> Result<(), Pip
             width: cam.width,
             height: cam.height,
             distortion_model: "plumb_bob".to_owned(),
-            d: if cam.distortion.is_empty() { vec![0.0; 5] } else { cam.distortion.clone() },
+            d: if cam.distortion.is_empty() {
+                vec![0.0; 5]
+            } else {
+                cam.distortion.clone()
+            },
             k: k.to_vec(),
             r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: vec![k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
+            p: vec![
+                k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0,
+            ],
         };
         w.write(&camera_topic("ingest", i, "calibration"), &calibration)?;
     }
@@ -387,36 +450,78 @@ pub fn write_messages(out: &IngestOutput, w: &mut StageWriter) -> Result<(), Pip
 /// # Errors
 /// [`PipelineError::Restore`] when a message is missing or does not decode.
 pub fn restore(record: &StageRecord, path: &Path) -> Result<IngestOutput, PipelineError> {
-    let bad = |why: String| PipelineError::Restore { path: path.display().to_string(), stage: Stage::Ingest, why };
+    let bad = |why: String| PipelineError::Restore {
+        path: path.display().to_string(),
+        stage: Stage::Ingest,
+        why,
+    };
     let Some(m) = record.on(MANIFEST_TOPIC).next() else {
         return Err(bad("no manifest".into()));
     };
-    let manifest = ImageManifest::decode(m.data.as_slice()).map_err(|e| bad(format!("manifest: {e}")))?;
+    let manifest =
+        ImageManifest::decode(m.data.as_slice()).map_err(|e| bad(format!("manifest: {e}")))?;
     let n = manifest.images.len();
     let mut images = Vec::with_capacity(n);
     let mut intrinsics = Vec::with_capacity(n);
     for i in 0..n {
         let topic = camera_topic("ingest", i, "image");
-        let msg = record.on(&topic).next().ok_or_else(|| bad(format!("no {topic}")))?;
-        let raw = foxglove::messages::RawImage::decode(msg.data.as_slice()).map_err(|e| bad(format!("{topic}: {e}")))?;
+        let msg = record
+            .on(&topic)
+            .next()
+            .ok_or_else(|| bad(format!("no {topic}")))?;
+        let raw = foxglove::messages::RawImage::decode(msg.data.as_slice())
+            .map_err(|e| bad(format!("{topic}: {e}")))?;
         if raw.encoding != "rgb8" || raw.data.len() != (raw.width * raw.height * 3) as usize {
-            return Err(bad(format!("{topic}: not a {}x{} rgb8 image", raw.width, raw.height)));
+            return Err(bad(format!(
+                "{topic}: not a {}x{} rgb8 image",
+                raw.width, raw.height
+            )));
         }
-        images.push(TrainImage { width: raw.width, height: raw.height, rgb: raw.data.to_vec() });
+        images.push(TrainImage {
+            width: raw.width,
+            height: raw.height,
+            rgb: raw.data.to_vec(),
+        });
         let topic = camera_topic("ingest", i, "calibration");
-        let msg = record.on(&topic).next().ok_or_else(|| bad(format!("no {topic}")))?;
-        let c = foxglove::messages::CameraCalibration::decode(msg.data.as_slice()).map_err(|e| bad(format!("{topic}: {e}")))?;
-        let [fx, _, cx, _, fy, cy, ..] = c.k[..] else { return Err(bad(format!("{topic}: K has {} values", c.k.len()))) };
-        let distortion = if c.d.iter().all(|v| *v == 0.0) { Vec::new() } else { c.d.clone() };
-        intrinsics.push(Pinhole { fx, fy, cx, cy, width: c.width, height: c.height, distortion });
+        let msg = record
+            .on(&topic)
+            .next()
+            .ok_or_else(|| bad(format!("no {topic}")))?;
+        let c = foxglove::messages::CameraCalibration::decode(msg.data.as_slice())
+            .map_err(|e| bad(format!("{topic}: {e}")))?;
+        let [fx, _, cx, _, fy, cy, ..] = c.k[..] else {
+            return Err(bad(format!("{topic}: K has {} values", c.k.len())));
+        };
+        let distortion = if c.d.iter().all(|v| *v == 0.0) {
+            Vec::new()
+        } else {
+            c.d.clone()
+        };
+        intrinsics.push(Pinhole {
+            fx,
+            fy,
+            cx,
+            cy,
+            width: c.width,
+            height: c.height,
+            distortion,
+        });
     }
-    let split = Split { is_test: manifest.images.iter().map(|e| e.split == "test").collect() };
+    let split = Split {
+        is_test: manifest.images.iter().map(|e| e.split == "test").collect(),
+    };
     let reference = manifest
         .images
         .iter()
         .map(|e| {
             let r = &e.reference_world_from_camera;
-            (r.len() == 12).then(|| affine_from_rows(&[[r[0], r[1], r[2], r[3]], [r[4], r[5], r[6], r[7]], [r[8], r[9], r[10], r[11]]]))
+            (r.len() == 12).then(|| {
+                affine_from_rows(&[
+                    [r[0], r[1], r[2], r[3]],
+                    [r[4], r[5], r[6], r[7]],
+                    [r[8], r[9], r[10], r[11]],
+                ])
+            })
         })
         .collect();
     Ok(IngestOutput {
@@ -446,7 +551,11 @@ impl IngestOutput {
     }
 }
 
-fn ingest_system(mut commands: Commands, cfg: Res<IngestConfig>, mut log: ResMut<McapLog>) -> Result<(), PipelineError> {
+fn ingest_system(
+    mut commands: Commands,
+    cfg: Res<IngestConfig>,
+    mut log: ResMut<McapLog>,
+) -> Result<(), PipelineError> {
     let bar = crate::runner::progress_bar("ingest", None);
     let out = ingest(&cfg, &|| bar.inc(1))?;
     bar.finish_and_clear();
@@ -492,8 +601,13 @@ mod tests {
     #[test]
     fn zero_and_negative_resolutions_are_rejected() {
         for v in [0, -5] {
-            let cfg = IngestConfig { width: Some(v), ..IngestConfig::default() };
-            let Err((key, _)) = cfg.validate() else { panic!("accepted width {v}") };
+            let cfg = IngestConfig {
+                width: Some(v),
+                ..IngestConfig::default()
+            };
+            let Err((key, _)) = cfg.validate() else {
+                panic!("accepted width {v}")
+            };
             assert_eq!(key, "ingest.width");
         }
     }

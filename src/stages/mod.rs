@@ -24,7 +24,18 @@ use crate::channels::{LogError, ReadError};
 /// A pipeline stage. One name per stage everywhere: this variant, `src/stages/<stage>.rs`,
 /// the `[<stage>]` config section, the `/<stage>/...` topics and `tests/stage_<stage>.rs`.
 #[derive(
-    SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
+    SystemSet,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "snake_case")]
 #[clap(rename_all = "snake_case")]
@@ -128,7 +139,9 @@ pub enum PipelineError {
         why: String,
     },
     /// The stage is not implemented yet; the run stops cleanly before it.
-    #[error("stage `{stage}` is not implemented yet ({issue}); every stage before it finished and is saved")]
+    #[error(
+        "stage `{stage}` is not implemented yet ({issue}); every stage before it finished and is saved"
+    )]
     NotImplemented {
         /// The stage.
         stage: Stage,
@@ -148,7 +161,10 @@ pub struct RunPlan {
 
 impl Default for RunPlan {
     fn default() -> Self {
-        Self { first: Stage::Ingest, last: Stage::Metrics }
+        Self {
+            first: Stage::Ingest,
+            last: Stage::Metrics,
+        }
     }
 }
 
@@ -167,7 +183,9 @@ pub fn stage_enabled(stage: Stage) -> impl FnMut(Res<RunPlan>, Res<RunStatus>) -
 }
 
 /// Pipes a stage system's result into [`RunStatus`].
-pub fn record_outcome(stage: Stage) -> impl FnMut(In<Result<(), PipelineError>>, ResMut<RunStatus>) + Clone {
+pub fn record_outcome(
+    stage: Stage,
+) -> impl FnMut(In<Result<(), PipelineError>>, ResMut<RunStatus>) + Clone {
     move |In(result): In<Result<(), PipelineError>>, mut status: ResMut<RunStatus>| {
         if let Err(e) = result
             && status.failure.is_none()
@@ -180,7 +198,12 @@ pub fn record_outcome(stage: Stage) -> impl FnMut(In<Result<(), PipelineError>>,
 /// Adds the system of a stage that a later issue implements: it stops the run, faking nothing.
 fn add_not_implemented(schedule: &mut Schedule, stage: Stage, issue: &'static str) {
     let system = move || Err(PipelineError::NotImplemented { stage, issue });
-    schedule.add_systems(system.pipe(record_outcome(stage)).in_set(stage).run_if(stage_enabled(stage)));
+    schedule.add_systems(
+        system
+            .pipe(record_outcome(stage))
+            .in_set(stage)
+            .run_if(stage_enabled(stage)),
+    );
 }
 
 /// Config section of a stage that is not implemented yet: it accepts no keys.

@@ -1,0 +1,169 @@
+//! Checkpoint files: a small MCAP file of attachments (raw little-endian f32 or
+//! bincode payloads, with media type and shapes in metadata), written under a
+//! temporary name, fsynced, then renamed, so that a crash never leaves a partial
+//! checkpoint under its final name (DESIGN.md §2).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use super::writer::{PROFILE, wall_clock_ns};
+use super::{LogError, ReadError};
+
+/// One named payload of a checkpoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tensor {
+    /// Name, e.g. `field/layer0/weight`.
+    pub name: String,
+    /// Media type, e.g. `application/x-f32le` or `application/x-bincode`.
+    pub media_type: String,
+    /// Shape, outermost first; empty for opaque payloads.
+    pub shape: Vec<u64>,
+    /// The bytes.
+    pub data: Vec<u8>,
+}
+
+/// `ckpt/step_NNNNNN.mcap` relative to the run folder.
+pub fn checkpoint_name(step: u64) -> String {
+    format!("ckpt/step_{step:06}.mcap")
+}
+
+/// Writes `tensors` to `path` atomically: `<path>.tmp`, fsync, rename, fsync of the folder.
+///
+/// # Errors
+/// When any write fails; `path` is then untouched.
+pub fn write_checkpoint(
+    path: &Path,
+    tensors: &[Tensor],
+    metadata: BTreeMap<String, String>,
+) -> Result<(), LogError> {
+    let tmp = PathBuf::from(format!("{}.tmp", path.display()));
+    let io = |p: &Path| {
+        let p = p.to_owned();
+        move |source| LogError::Io { path: p, source }
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let sync = file.try_clone().map_err(io(&tmp))?;
+    let mcap_err = |source| LogError::Mcap {
+        path: tmp.clone(),
+        source,
+    };
+    let mut w = mcap::WriteOptions::new()
+        .profile(PROFILE)
+        .create(BufWriter::new(file))
+        .map_err(mcap_err)?;
+    w.write_metadata(&mcap::records::Metadata {
+        name: "sanerf.checkpoint".into(),
+        metadata,
+    })
+    .map_err(mcap_err)?;
+    let now = wall_clock_ns();
+    for t in tensors {
+        let shape: Vec<String> = t.shape.iter().map(u64::to_string).collect();
+        let attachment = mcap::Attachment {
+            log_time: now,
+            create_time: now,
+            name: t.name.clone(),
+            media_type: format!("{}; shape={}", t.media_type, shape.join("x")),
+            data: std::borrow::Cow::Borrowed(&t.data),
+        };
+        w.attach(&attachment).map_err(mcap_err)?;
+    }
+    w.finish().map_err(mcap_err)?;
+    drop(w);
+    sync.sync_all().map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    if let Some(dir) = path.parent()
+        && let Ok(d) = File::open(dir)
+    {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Reads a checkpoint written by [`write_checkpoint`].
+///
+/// # Errors
+/// When the file is missing or not a complete checkpoint.
+pub fn read_checkpoint(path: &Path) -> Result<Vec<Tensor>, ReadError> {
+    let bytes = std::fs::read(path).map_err(|source| ReadError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let bad = |why: String| ReadError::Incomplete {
+        path: path.to_owned(),
+        stage: "checkpoint",
+        why,
+    };
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(|e| bad(e.to_string()))?
+        .ok_or_else(|| bad("no summary".into()))?;
+    summary
+        .attachment_indexes
+        .iter()
+        .map(|index| {
+            let a = mcap::read::attachment(&bytes, index).map_err(|e| bad(e.to_string()))?;
+            let (media_type, shape) = a
+                .media_type
+                .split_once("; shape=")
+                .unwrap_or((&a.media_type, ""));
+            let shape = shape
+                .split('x')
+                .filter(|s| !s.is_empty())
+                .map(str::parse)
+                .collect::<Result<_, _>>();
+            Ok(Tensor {
+                name: a.name.clone(),
+                media_type: media_type.to_owned(),
+                shape: shape.map_err(|_| bad(format!("bad shape in {}", a.media_type)))?,
+                data: a.data.into_owned(),
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_no_partial_file() -> Result<(), Box<dyn std::error::Error>> {
+        let dir = std::env::temp_dir().join(format!("sanerf-ckpt-{}", std::process::id()));
+        let path = dir.join(checkpoint_name(12));
+        let weights: Vec<u8> = [1.0f32, -2.0, 3.5]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let tensors = vec![
+            Tensor {
+                name: "w".into(),
+                media_type: "application/x-f32le".into(),
+                shape: vec![3],
+                data: weights,
+            },
+            Tensor {
+                name: "rng".into(),
+                media_type: "application/x-bincode".into(),
+                shape: vec![],
+                data: vec![7; 9],
+            },
+        ];
+        write_checkpoint(
+            &path,
+            &tensors,
+            BTreeMap::from([("step".into(), "12".into())]),
+        )?;
+        assert_eq!(read_checkpoint(&path)?, tensors);
+        assert!(!PathBuf::from(format!("{}.tmp", path.display())).exists());
+        // A truncated checkpoint is refused, not half-read.
+        let bytes = std::fs::read(&path)?;
+        std::fs::write(&path, &bytes[..bytes.len() / 2])?;
+        assert!(read_checkpoint(&path).is_err());
+        std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,192 @@
+//! Every channel's schema resolves in the embedded descriptors, every `.proto`
+//! message is used, one message per channel round-trips through an MCAP file and
+//! decodes dynamically from the schema stored in that file (as Rerun and Foxglove
+//! do), and field numbers never change (the committed snapshot).
+#![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
+
+use std::collections::BTreeSet;
+
+use prost_reflect::{DescriptorPool, DynamicMessage, Value};
+use sanerf::channels::proto::{ImageEntry, ImageManifest, StageEnd};
+use sanerf::channels::{
+    ALL, LogTarget, McapLog, RunMetadata, SANERF_DESCRIPTOR_SET, STAGE_END_TOPIC, schema_data,
+};
+use sanerf::stages::Stage;
+
+#[test]
+fn every_channel_resolves_and_every_message_is_used() {
+    let ours = DescriptorPool::decode(SANERF_DESCRIPTOR_SET).unwrap();
+    let mut used = BTreeSet::new();
+    for spec in ALL {
+        let data = schema_data(spec.schema)
+            .unwrap_or_else(|| panic!("{}: no schema data for {}", spec.topic, spec.schema));
+        let pool = DescriptorPool::decode(data.as_ref())
+            .unwrap_or_else(|e| panic!("{}: {e}", spec.schema));
+        let msg = pool
+            .get_message_by_name(spec.schema)
+            .unwrap_or_else(|| panic!("{}: {} not in its schema", spec.topic, spec.schema));
+        // A used message uses its message-typed fields too.
+        let mut stack = vec![msg];
+        while let Some(m) = stack.pop() {
+            if used.insert(m.full_name().to_owned()) {
+                stack.extend(m.fields().filter_map(|f| f.kind().as_message().cloned()));
+            }
+        }
+    }
+    for m in ours.all_messages() {
+        assert!(
+            used.contains(m.full_name()),
+            "{} is defined in schemas/sanerf but no channel uses it",
+            m.full_name()
+        );
+    }
+}
+
+#[test]
+fn one_message_per_channel_round_trips_and_decodes_dynamically() {
+    let mut log = McapLog::new(LogTarget::Memory, RunMetadata::default());
+    let mut w = log.begin(Stage::Ingest).unwrap();
+    let raw = foxglove::messages::RawImage {
+        frame_id: "cam00".into(),
+        width: 2,
+        height: 1,
+        encoding: "rgb8".into(),
+        step: 6,
+        data: vec![1, 2, 3, 4, 5, 6].into(),
+        ..Default::default()
+    };
+    w.write("/ingest/cam00/image", &raw).unwrap();
+    let cal = foxglove::messages::CameraCalibration {
+        frame_id: "cam00".into(),
+        width: 2,
+        height: 1,
+        k: vec![10.0, 0.0, 0.5, 0.0, 10.0, 0.0, 0.0, 0.0, 1.0],
+        ..Default::default()
+    };
+    w.write("/ingest/cam00/calibration", &cal).unwrap();
+    let manifest = ImageManifest {
+        scene: "s".into(),
+        images: vec![ImageEntry {
+            index: 0,
+            file: "a.png".into(),
+            split: "test".into(),
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    w.write("/ingest/manifest", &manifest).unwrap();
+    log.end(w, "", 0).unwrap();
+    let bytes = log.memory_file(Stage::Ingest).unwrap();
+
+    let summary = mcap::Summary::read(bytes)
+        .unwrap()
+        .expect("the file has a summary");
+    let topics: BTreeSet<&str> = summary
+        .channels
+        .values()
+        .map(|c| c.topic.as_str())
+        .collect();
+    let written: BTreeSet<&str> = ALL.iter().map(|c| c.topic).collect();
+    let normalised: BTreeSet<String> = topics.iter().map(|t| t.replace("cam00", "camNN")).collect();
+    assert_eq!(
+        normalised,
+        written.iter().map(|t| (*t).to_owned()).collect(),
+        "one message per channel"
+    );
+
+    let mut checked = 0;
+    for msg in mcap::MessageStream::new(bytes).unwrap() {
+        let msg = msg.unwrap();
+        let schema = msg.channel.schema.as_ref().unwrap();
+        assert_eq!(schema.encoding, "protobuf");
+        assert_eq!(msg.channel.message_encoding, "protobuf");
+        let pool = DescriptorPool::decode(schema.data.as_ref()).unwrap();
+        let desc = pool.get_message_by_name(&schema.name).unwrap();
+        let dynamic = DynamicMessage::decode(desc, msg.data.as_ref()).unwrap();
+        let field = |name: &str| dynamic.get_field_by_name(name).map(|v| v.into_owned());
+        match msg.channel.topic.as_str() {
+            "/ingest/cam00/image" => {
+                assert_eq!(field("encoding"), Some(Value::String("rgb8".into())));
+            }
+            "/ingest/cam00/calibration" => assert_eq!(field("width"), Some(Value::U32(2))),
+            "/ingest/manifest" => {
+                let Some(Value::List(images)) = field("images") else {
+                    panic!("no images field")
+                };
+                let Value::Message(entry) = &images[0] else {
+                    panic!("not a message")
+                };
+                assert_eq!(
+                    entry.get_field_by_name("split").map(|v| v.into_owned()),
+                    Some(Value::String("test".into()))
+                );
+            }
+            "/pipeline/stage_secs" => {
+                // Written by `end`: the stage's wall time.
+                let Some(Value::F64(secs)) = field("value") else {
+                    panic!("no value")
+                };
+                assert!(secs.is_finite() && secs >= 0.0, "{secs}");
+            }
+            STAGE_END_TOPIC => {
+                assert_eq!(field("stage"), Some(Value::String("ingest".into())));
+                assert_eq!(field("message_count"), Some(Value::U64(4)));
+            }
+            other => panic!("unexpected topic {other}"),
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, 5);
+    // The header profile and the config metadata are there too.
+    let _ = StageEnd::default();
+    assert!(
+        summary
+            .metadata_indexes
+            .iter()
+            .any(|m| m.name == "sanerf.config")
+    );
+    assert!(
+        summary
+            .metadata_indexes
+            .iter()
+            .any(|m| m.name == "sanerf.stage_end.ingest")
+    );
+}
+
+/// `(message, field, number, type)` of every sanerf field: a field is never renumbered or retyped.
+#[test]
+fn schema_evolution_guard() {
+    let pool = DescriptorPool::decode(SANERF_DESCRIPTOR_SET).unwrap();
+    let mut lines = Vec::new();
+    for m in pool.all_messages() {
+        for f in m.fields() {
+            let card = if f.is_list() { "repeated " } else { "" };
+            lines.push(format!(
+                "{} {} = {} {card}{:?}",
+                m.full_name(),
+                f.name(),
+                f.number(),
+                f.kind()
+            ));
+        }
+    }
+    lines.sort();
+    let current = lines.join("\n") + "\n";
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/snapshot.txt");
+    if std::env::var_os("UPDATE_SNAPSHOT").is_some() {
+        std::fs::write(&path, &current).unwrap();
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    let old: BTreeSet<&str> = committed.lines().collect();
+    let new: BTreeSet<&str> = current.lines().collect();
+    let removed: Vec<&&str> = old.difference(&new).collect();
+    assert!(
+        removed.is_empty(),
+        "fields renumbered, retyped or removed: {removed:?} (never renumber a field; add new ones)"
+    );
+    let added: Vec<&&str> = new.difference(&old).collect();
+    assert!(
+        added.is_empty(),
+        "new fields {added:?}: run with UPDATE_SNAPSHOT=1 and commit schemas/snapshot.txt"
+    );
+}

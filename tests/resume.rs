@@ -236,3 +236,61 @@ fn changed_config_recomputes_the_stage() {
         "the stage was not recomputed with the new config"
     );
 }
+
+#[test]
+fn only_and_from_reuse_earlier_stages() {
+    let dir = temp_dir("only_from");
+    let scene = dir.join("scene");
+    Synthetic::new(4, 32, 24).write_poses_json(&scene);
+    let pipe = pipeline(&dir, &scene, "");
+    let run_dir = dir.join("run");
+    let rd = run_dir.to_str().unwrap();
+    let file = run_dir.join("00_ingest.mcap");
+    // --only before any run: nothing to reuse, and ingest has no earlier stage, so it runs.
+    assert!(
+        run(&[pipe.to_str().unwrap(), "--run-dir", rd])
+            .status
+            .success()
+    );
+    let first = payloads(&file);
+    // --only ingest recomputes ingest, with the same payloads.
+    let out = run(&[pipe.to_str().unwrap(), "--run-dir", rd, "--only", "ingest"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(payloads(&file), first);
+    // --from sift_triplets restores ingest untouched, then stops at the unimplemented stage.
+    let before = std::fs::read(&file).unwrap();
+    let out = run(&[
+        pipe.to_str().unwrap(),
+        "--run-dir",
+        rd,
+        "--from",
+        "sift_triplets",
+        "--until",
+        "metrics",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("not implemented"), "{stderr}");
+    assert_eq!(
+        std::fs::read(&file).unwrap(),
+        before,
+        "a restored stage file was rewritten"
+    );
+    // --from a stage whose predecessors are missing is a clear error.
+    let empty = dir.join("empty_run");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = run(&[
+        pipe.to_str().unwrap(),
+        "--run-dir",
+        empty.to_str().unwrap(),
+        "--from",
+        "sift_triplets",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("cannot restore stage `ingest`"), "{stderr}");
+}

@@ -72,6 +72,8 @@ pub fn build_world(pipeline: &Pipeline, log: McapLog, plan: RunPlan) -> World {
     let mut world = World::new();
     let f = &pipeline.file;
     world.insert_resource(f.ingest.clone());
+    world.insert_resource(f.sift_triplets.clone());
+    world.insert_resource(f.reference_frame.clone());
     world.insert_resource(Seed(f.run.seed));
     world.insert_resource(Step(0));
     world.insert_resource(log);

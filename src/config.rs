@@ -190,6 +190,9 @@ impl Pipeline {
         file.ingest
             .validate()
             .map_err(|(key, why)| invalid(&key, why))?;
+        file.sift_triplets
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
         if file.run.steps == 0 {
             return Err(invalid("run.steps", "must be at least 1".into()));
         }

@@ -11,7 +11,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::app::{Preprocess, Step, TrainStep, build_world};
 use crate::channels::{LogTarget, McapLog, ReadError, RunMetadata, read_stage_file};
 use crate::config::Pipeline;
-use crate::stages::{PipelineError, RunPlan, RunStatus, Stage, ingest};
+use crate::stages::{
+    PipelineError, RunPlan, RunStatus, Stage, ingest, reference_frame, sift_triplets,
+};
 
 /// Name of the lock file in a run folder.
 pub const LOCK_FILE: &str = "run.lock";
@@ -247,22 +249,40 @@ fn restore(
     path: &Path,
     hash: Option<&str>,
 ) -> Result<(), ReadError> {
-    match stage {
-        Stage::Ingest => {
-            let record = read_stage_file(path, stage, hash)?;
-            let out = ingest::restore(&record, path).map_err(|e| ReadError::Incomplete {
-                path: path.to_owned(),
-                stage: stage.name(),
-                why: e.to_string(),
-            })?;
-            out.insert_into(world);
-            Ok(())
-        }
-        // Not implemented yet, so never written: nothing to restore.
-        _ => Err(ReadError::Missing {
+    let bad = |e: PipelineError| ReadError::Incomplete {
+        path: path.to_owned(),
+        stage: stage.name(),
+        why: e.to_string(),
+    };
+    if !stage.is_implemented() {
+        // Never written: nothing to restore.
+        return Err(ReadError::Missing {
             path: path.to_owned(),
-        }),
+        });
     }
+    let record = read_stage_file(path, stage, hash)?;
+    match stage {
+        Stage::Ingest => ingest::restore(&record, path)
+            .map_err(bad)?
+            .insert_into(world),
+        Stage::SiftTriplets => {
+            let n = world
+                .get_resource::<ingest::Images>()
+                .map_or(0, |i| i.0.len());
+            sift_triplets::restore(&record, path, n)
+                .map_err(bad)?
+                .insert_into(world);
+        }
+        Stage::ReferenceFrame => {
+            world.insert_resource(reference_frame::restore(&record, path).map_err(bad)?)
+        }
+        _ => {
+            return Err(ReadError::Missing {
+                path: path.to_owned(),
+            });
+        }
+    }
+    Ok(())
 }
 
 fn check(world: &mut bevy_ecs::world::World) -> Result<(), RunError> {

@@ -58,7 +58,15 @@ macro_rules! sanerf_message {
         }
     )*};
 }
-sanerf_message!(StageEnd, ImageManifest, Scalar);
+sanerf_message!(
+    StageEnd,
+    ImageManifest,
+    Scalar,
+    SiftFeatures,
+    PairMatches,
+    TripletMatches,
+    ReferenceSelection
+);
 
 /// One channel of the pipeline: a topic (with `camNN` standing for a camera index) and its schema.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -92,6 +100,22 @@ pub const ALL: &[ChannelSpec] = &[
     ChannelSpec {
         topic: STAGE_END_TOPIC,
         schema: "sanerf.StageEnd",
+    },
+    ChannelSpec {
+        topic: "/sift_triplets/camNN/features",
+        schema: "sanerf.SiftFeatures",
+    },
+    ChannelSpec {
+        topic: "/sift_triplets/pairs",
+        schema: "sanerf.PairMatches",
+    },
+    ChannelSpec {
+        topic: "/sift_triplets/triplets",
+        schema: "sanerf.TripletMatches",
+    },
+    ChannelSpec {
+        topic: "/reference_frame/selection",
+        schema: "sanerf.ReferenceSelection",
     },
     ChannelSpec {
         topic: STAGE_SECS_TOPIC,

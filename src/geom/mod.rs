@@ -162,6 +162,35 @@ mod tests {
     }
 
     #[test]
+    fn projected_points_lie_on_their_epipolar_lines() {
+        let k = Pinhole::centred(300.0, 320, 240);
+        let a = DAffine3::IDENTITY;
+        let b = DAffine3::from_rotation_translation(
+            glam::DQuat::from_rotation_y(0.1),
+            DVec3::new(0.5, 0.05, 0.1),
+        );
+        let f = fundamental_from_poses(&k, &a, &k, &b);
+        let project = |cam: &DAffine3, p: DVec3| {
+            let q = cam.inverse().transform_point3(p);
+            [k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy]
+        };
+        for p in [
+            DVec3::new(0.3, -0.2, 4.0),
+            DVec3::new(-1.0, 0.5, 6.0),
+            DVec3::new(0.0, 0.0, 3.0),
+        ] {
+            let d = symmetric_epipolar_distance(&f, project(&a, p), project(&b, p));
+            assert!(d < 1e-9, "a true match is {d} px off its epipolar line");
+        }
+        // A point moved 2 px across the epipolar line measures about 2 px in image b.
+        let p = DVec3::new(0.3, -0.2, 4.0);
+        let (xa, mut xb) = (project(&a, p), project(&b, p));
+        xb[1] += 2.0;
+        let d = symmetric_epipolar_distance(&f, xa, xb);
+        assert!(d > 0.5 && d < 3.0, "{d}");
+    }
+
+    #[test]
     fn resize_keeps_the_centre() {
         let cam = Pinhole::centred(400.0, 504, 378);
         let half = cam.resized(252, 189);
@@ -169,4 +198,44 @@ mod tests {
         assert!((half.cy - (189.0 - 1.0) / 2.0).abs() < 1e-12);
         assert!((half.fx - 200.0).abs() < 1e-12);
     }
+}
+
+/// The fundamental matrix `F` with `x_b^T F x_a = 0` for pixels `x_a` of camera `a` and
+/// `x_b` of camera `b`, from their intrinsics and `world_from_camera` poses.
+pub fn fundamental_from_poses(
+    k_a: &Pinhole,
+    world_from_a: &DAffine3,
+    k_b: &Pinhole,
+    world_from_b: &DAffine3,
+) -> DMat3 {
+    // b_from_a = b_from_world * world_from_a; x_b = R x_a + t.
+    let b_from_a = world_from_b.inverse() * *world_from_a;
+    let (r, t) = (b_from_a.matrix3, b_from_a.translation);
+    let t_cross = DMat3::from_cols(
+        DVec3::new(0.0, t.z, -t.y),
+        DVec3::new(-t.z, 0.0, t.x),
+        DVec3::new(t.y, -t.x, 0.0),
+    );
+    let essential = t_cross * r;
+    let k = |c: &Pinhole| {
+        DMat3::from_cols(
+            DVec3::new(c.fx, 0.0, 0.0),
+            DVec3::new(0.0, c.fy, 0.0),
+            DVec3::new(c.cx, c.cy, 1.0),
+        )
+    };
+    k(k_b).inverse().transpose() * essential * k(k_a).inverse()
+}
+
+/// The symmetric epipolar distance of a match, pixels: the mean of the distances of
+/// `x_b` to the epipolar line `F x_a` and of `x_a` to `F^T x_b`.
+pub fn symmetric_epipolar_distance(f: &DMat3, x_a: [f64; 2], x_b: [f64; 2]) -> f64 {
+    let a = DVec3::new(x_a[0], x_a[1], 1.0);
+    let b = DVec3::new(x_b[0], x_b[1], 1.0);
+    let line_b = *f * a;
+    let line_a = f.transpose() * b;
+    let err = b.dot(line_b).abs();
+    let d_b = err / line_b.truncate().length().max(f64::MIN_POSITIVE);
+    let d_a = err / line_a.truncate().length().max(f64::MIN_POSITIVE);
+    0.5 * (d_a + d_b)
 }

@@ -106,7 +106,10 @@ impl Stage {
 
     /// Whether a later issue still has to implement this stage.
     pub fn is_implemented(self) -> bool {
-        matches!(self, Self::Ingest)
+        matches!(
+            self,
+            Self::Ingest | Self::SiftTriplets | Self::ReferenceFrame
+        )
     }
 }
 
@@ -119,9 +122,15 @@ impl std::fmt::Display for Stage {
 /// Why a stage stopped the run.
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
-    /// The stage's work failed on its input.
+    /// Ingest failed on its input.
     #[error(transparent)]
     Ingest(#[from] ingest::IngestError),
+    /// SIFT or matching failed.
+    #[error(transparent)]
+    Sift(#[from] sift_triplets::SiftError),
+    /// No reference frame, or frames not covered.
+    #[error(transparent)]
+    ReferenceFrame(#[from] reference_frame::ReferenceFrameError),
     /// The log could not be written.
     #[error(transparent)]
     Log(#[from] LogError),

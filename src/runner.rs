@@ -274,7 +274,7 @@ fn restore(
                 .insert_into(world);
         }
         Stage::ReferenceFrame => {
-            world.insert_resource(reference_frame::restore(&record, path).map_err(bad)?)
+            world.insert_resource(reference_frame::restore(&record, path).map_err(bad)?);
         }
         _ => {
             return Err(ReadError::Missing {

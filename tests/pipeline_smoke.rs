@@ -61,6 +61,22 @@ fn summary(run_dir: &Path) -> serde_json::Value {
             (sum as f64 / img.data.len() as f64 * 100.0).round() / 100.0
         })
         .collect();
+    let sift = read_stage_file(
+        &run_dir.join("01_sift_triplets.mcap"),
+        Stage::SiftTriplets,
+        None,
+    )
+    .unwrap();
+    let sift = sanerf::stages::sift_triplets::restore(&sift, &path, manifest.images.len()).unwrap();
+    let reference = read_stage_file(
+        &run_dir.join("02_reference_frame.mcap"),
+        Stage::ReferenceFrame,
+        None,
+    )
+    .unwrap();
+    let reference = sanerf::stages::reference_frame::restore(&reference, &path).unwrap();
+    let keypoints: Vec<usize> = sift.features.0.iter().map(|f| f.keypoints.len()).collect();
+    let verified: usize = sift.pairs.pairs.iter().map(|p| p.inliers()).sum();
     let mut metadata: Vec<String> = s.metadata_indexes.iter().map(|m| m.name.clone()).collect();
     metadata.sort();
     serde_json::json!({
@@ -71,6 +87,17 @@ fn summary(run_dir: &Path) -> serde_json::Value {
         "images": images,
         "mean_pixel": mean,
         "stage_end": { "stage": record.end.stage, "message_count": record.end.message_count },
+        "sift_triplets": {
+            "keypoints": keypoints,
+            "pairs": sift.pairs.pairs.len(),
+            "verified_matches": verified,
+            "triplets": sift.triplets.0.len(),
+        },
+        "reference_frame": {
+            "reference": reference.0.reference,
+            "hops": reference.0.hops,
+            "uncovered": reference.0.uncovered,
+        },
     })
 }
 
@@ -125,13 +152,16 @@ fn a_full_run_stops_cleanly_at_the_first_unimplemented_stage() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(
-        stderr.contains("`sift_triplets` is not implemented yet"),
+        stderr.contains("`pose_net` is not implemented yet"),
         "{stderr}"
     );
-    // Nothing lost: ingest finished and restores.
-    assert!(read_stage_file(&run_dir.join("00_ingest.mcap"), Stage::Ingest, None).is_ok());
+    // Nothing lost: every implemented stage finished and restores.
+    for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
+        let file = run_dir.join(stage.file_name());
+        assert!(read_stage_file(&file, stage, None).is_ok(), "{stage}");
+    }
     assert!(
-        !run_dir.join("01_sift_triplets.mcap").exists(),
+        !run_dir.join(Stage::PoseNet.file_name()).exists(),
         "an unimplemented stage wrote output"
     );
 }

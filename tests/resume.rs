@@ -37,83 +37,92 @@ impl Rng {
     }
 }
 
+/// The stage files that a run to `reference_frame` writes.
+const PREPROCESS: [Stage; 3] = [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame];
+
+/// Every stage's payloads, without the wall-clock durations.
+fn stage_payloads(run_dir: &Path, stage: Stage) -> Vec<OwnedMessage> {
+    let record = read_stage_file(&run_dir.join(stage.file_name()), stage, None)
+        .unwrap_or_else(|e| panic!("{e}"));
+    record
+        .messages
+        .into_iter()
+        .filter(|m| m.topic != STAGE_SECS_TOPIC)
+        .collect()
+}
+
 #[test]
 fn kill_9_at_seeded_moments_then_resume() {
     let dir = temp_dir("kill9");
+    // Ten real photographs of the shipped scene, as a plain image folder.
     let scene = dir.join("scene");
-    Synthetic::new(24, 400, 300).write_poses_json(&scene);
-    let pipe = pipeline(&dir, &scene, "");
+    std::fs::create_dir_all(&scene).unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fern_small/images");
+    for i in 0..10 {
+        let name = format!("image{i:03}.jpg");
+        std::fs::copy(shipped.join(&name), scene.join(&name)).unwrap();
+    }
+    let pipe = dir.join("pipeline.toml");
+    std::fs::write(
+        &pipe,
+        format!(
+            "[run]\nuntil = \"reference_frame\"\n\n[ingest]\npath = {:?}\nfx = 204.0\n",
+            scene.display().to_string()
+        ),
+    )
+    .unwrap();
+    let pipe = pipe.to_str().unwrap();
 
-    // The uninterrupted reference.
+    // The uninterrupted reference, timed.
     let reference_dir = dir.join("reference");
-    let out = run(&[
-        pipe.to_str().unwrap(),
-        "--run-dir",
-        reference_dir.to_str().unwrap(),
-    ]);
+    let t0 = Instant::now();
+    let out = run(&[pipe, "--run-dir", reference_dir.to_str().unwrap()]);
+    let full = t0.elapsed();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let reference = payloads(&reference_dir.join("00_ingest.mcap"));
-
-    // Calibration: when the stage file appears and when the run ends.
-    let calib = dir.join("calibration");
-    let t0 = Instant::now();
-    let mut child = sanerf_run()
-        .args([pipe.to_str().unwrap(), "--run-dir", calib.to_str().unwrap()])
-        .spawn()
-        .unwrap();
-    let mut file_at = None;
-    while child.try_wait().unwrap().is_none() {
-        if file_at.is_none() && calib.join("00_ingest.mcap").exists() {
-            file_at = Some(t0.elapsed());
-        }
-        std::thread::sleep(Duration::from_micros(200));
-    }
-    let full = t0.elapsed();
-    let file_at = file_at.unwrap_or(full * 4 / 5);
+    let reference: Vec<_> = PREPROCESS
+        .iter()
+        .map(|&s| stage_payloads(&reference_dir, s))
+        .collect();
 
     let mut rng = Rng(20_261_214);
-    // Kills before the stage file exists, while it is written, and after its StageEnd.
-    let (mut no_file, mut partial, mut complete) = (0, 0, 0);
+    // Per stage: kills before its file existed, while it was written, after its StageEnd.
+    let mut seen = [[0u32; 3]; 3];
     for trial in 0..30 {
         let run_dir = dir.join(format!("trial{trial:02}"));
-        let file = run_dir.join("00_ingest.mcap");
-        // A third of the kills anywhere; the rest while the file is being written.
-        let (us, file_us) = (full.as_micros() as u64, file_at.as_micros() as u64);
-        let delay = if trial % 3 == 0 {
-            rng.below(us * 3 / 2 + 1_000)
+        // A third of the kills early, where ingest runs; the rest anywhere.
+        let span = if trial % 3 == 0 {
+            full / 8
         } else {
-            file_us.saturating_sub(2_000) + rng.below(us.saturating_sub(file_us) + 3_000)
+            full * 6 / 5
         };
-        let delay = Duration::from_micros(delay);
+        let delay = Duration::from_micros(rng.below(span.as_micros() as u64));
         let mut child = sanerf_run()
-            .args([
-                pipe.to_str().unwrap(),
-                "--run-dir",
-                run_dir.to_str().unwrap(),
-            ])
+            .args([pipe, "--run-dir", run_dir.to_str().unwrap()])
             .spawn()
             .unwrap();
         std::thread::sleep(delay);
         let _ = child.kill(); // SIGKILL
         let _ = child.wait();
 
-        let before = std::fs::read(&file).ok();
-        let was_complete = read_stage_file(&file, Stage::Ingest, None).is_ok();
-        match (&before, was_complete) {
-            (None, _) => no_file += 1,
-            (Some(_), false) => partial += 1,
-            (Some(_), true) => complete += 1,
+        let mut finished = Vec::new();
+        for (k, &stage) in PREPROCESS.iter().enumerate() {
+            let file = run_dir.join(stage.file_name());
+            let bytes = std::fs::read(&file).ok();
+            let complete = read_stage_file(&file, stage, None).is_ok();
+            seen[k][match (&bytes, complete) {
+                (None, _) => 0,
+                (Some(_), false) => 1,
+                (Some(_), true) => 2,
+            }] += 1;
+            if complete {
+                finished.push((file, bytes));
+            }
         }
-        let args = [
-            pipe.to_str().unwrap(),
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--resume",
-        ];
+        let args = [pipe, "--run-dir", run_dir.to_str().unwrap(), "--resume"];
         let out = if run_dir.exists() {
             run(&args)
         } else {
@@ -124,25 +133,32 @@ fn kill_9_at_seeded_moments_then_resume() {
             "trial {trial}: resume failed: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        if was_complete {
+        for (file, before) in finished {
             assert_eq!(
                 std::fs::read(&file).ok(),
                 before,
-                "trial {trial}: a finished stage file was rewritten"
+                "trial {trial}: finished {} was rewritten",
+                file.display()
             );
         }
-        assert_eq!(
-            payloads(&file),
-            reference,
-            "trial {trial}: resumed run differs from the uninterrupted one"
+        for (k, &stage) in PREPROCESS.iter().enumerate() {
+            assert_eq!(
+                stage_payloads(&run_dir, stage),
+                reference[k],
+                "trial {trial}: {stage} differs from the uninterrupted run"
+            );
+        }
+    }
+    for (k, stage) in PREPROCESS.iter().enumerate() {
+        let [none, partial, done] = seen[k];
+        eprintln!(
+            "kill -9 ({full:?} run): {stage}: {none} before its file, {partial} while writing it, {done} after its StageEnd"
         );
     }
-    eprintln!(
-        "kill -9 (run {full:?}, file from {file_at:?}): {no_file} before the stage file, {partial} while writing it, {complete} after its StageEnd; all resumed"
-    );
+    // Some kill must have interrupted a stage, and some must have found a finished one to reuse.
     assert!(
-        no_file + partial > 0 && complete > 0,
-        "the kills did not spread over the stage; the test proves little"
+        seen.iter().any(|s| s[0] + s[1] > 0) && seen[0][2] > 0,
+        "the kills did not spread over the stages: {seen:?}"
     );
 }
 
@@ -193,10 +209,10 @@ fn truncation_returns_the_whole_stage_or_none() {
             }
         }
     }
-    // Zero-filled tail: damage, not a stage.
+    // Zeros over part of the data section: damage, not a stage.
     let mut zeroed = bytes.clone();
     let n = zeroed.len();
-    zeroed[n / 2..].fill(0);
+    zeroed[n / 8..n / 4].fill(0);
     assert!(read_stage(&zeroed, Path::new("zero"), Stage::Ingest, None).is_err());
     eprintln!("truncation: {whole_count} cuts kept the whole stage, {none_count} gave none");
     assert!(none_count > 0);
@@ -261,7 +277,7 @@ fn only_and_from_reuse_earlier_stages() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert_eq!(payloads(&file), first);
-    // --from sift_triplets restores ingest untouched, then stops at the unimplemented stage.
+    // --from sift_triplets restores ingest untouched and computes sift_triplets.
     let before = std::fs::read(&file).unwrap();
     let out = run(&[
         pipe.to_str().unwrap(),
@@ -270,11 +286,11 @@ fn only_and_from_reuse_earlier_stages() {
         "--from",
         "sift_triplets",
         "--until",
-        "metrics",
+        "sift_triplets",
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
-    assert!(stderr.contains("not implemented"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(run_dir.join(Stage::SiftTriplets.file_name()).exists());
     assert_eq!(
         std::fs::read(&file).unwrap(),
         before,

@@ -7,7 +7,7 @@
 use std::collections::BTreeSet;
 
 use prost_reflect::{DescriptorPool, DynamicMessage, Value};
-use sanerf::channels::proto::{ImageEntry, ImageManifest, StageEnd};
+use sanerf::channels::proto::{self, ImageEntry, ImageManifest, StageEnd};
 use sanerf::channels::{
     ALL, LogTarget, McapLog, RunMetadata, SANERF_DESCRIPTOR_SET, STAGE_END_TOPIC, schema_data,
 };
@@ -75,6 +75,49 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         ..Default::default()
     };
     w.write("/ingest/manifest", &manifest).unwrap();
+    let features = proto::SiftFeatures {
+        camera: 0,
+        x: vec![1.5],
+        y: vec![2.5],
+        size: vec![3.0],
+        angle: vec![90.0],
+        response: vec![0.1],
+        octave: vec![1],
+        descriptors: vec![0; 512],
+        ..Default::default()
+    };
+    w.write("/sift_triplets/cam00/features", &features).unwrap();
+    let pairs = proto::PairMatches {
+        verification: "fundamental".into(),
+        pairs: vec![proto::PairMatch {
+            i: 0,
+            j: 1,
+            kp_i: vec![4],
+            kp_j: vec![5],
+            inlier: vec![true],
+        }],
+        ..Default::default()
+    };
+    w.write("/sift_triplets/pairs", &pairs).unwrap();
+    let triplets = proto::TripletMatches {
+        triplets: vec![proto::Triplet {
+            anchor: 2,
+            i: 0,
+            j: 1,
+            kp_anchor: vec![7],
+            kp_i: vec![4],
+            kp_j: vec![5],
+        }],
+        ..Default::default()
+    };
+    w.write("/sift_triplets/triplets", &triplets).unwrap();
+    let selection = proto::ReferenceSelection {
+        reference: 2,
+        hops: vec![1, 1, 0],
+        duplicate_of: vec![-1; 3],
+        ..Default::default()
+    };
+    w.write("/reference_frame/selection", &selection).unwrap();
     log.end(w, "", 0).unwrap();
     let bytes = log.memory_file(Stage::Ingest).unwrap();
 
@@ -121,6 +164,33 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
                     Some(Value::String("test".into()))
                 );
             }
+            "/sift_triplets/cam00/features" => {
+                assert_eq!(field("x"), Some(Value::List(vec![Value::F32(1.5)])));
+            }
+            "/sift_triplets/pairs" => assert_eq!(
+                field("verification"),
+                Some(Value::String("fundamental".into()))
+            ),
+            "/sift_triplets/triplets" => {
+                let Some(Value::List(t)) = field("triplets") else {
+                    panic!("no triplets")
+                };
+                let Value::Message(t) = &t[0] else {
+                    panic!("not a message")
+                };
+                assert_eq!(
+                    t.get_field_by_name("anchor").map(|v| v.into_owned()),
+                    Some(Value::U32(2))
+                );
+            }
+            "/reference_frame/selection" => assert_eq!(
+                field("hops"),
+                Some(Value::List(vec![
+                    Value::I32(1),
+                    Value::I32(1),
+                    Value::I32(0)
+                ]))
+            ),
             "/pipeline/stage_secs" => {
                 // Written by `end`: the stage's wall time.
                 let Some(Value::F64(secs)) = field("value") else {
@@ -130,13 +200,13 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(4)));
+                assert_eq!(field("message_count"), Some(Value::U64(8)));
             }
             other => panic!("unexpected topic {other}"),
         }
         checked += 1;
     }
-    assert_eq!(checked, 5);
+    assert_eq!(checked, 9);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

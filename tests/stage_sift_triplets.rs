@@ -227,7 +227,7 @@ fn shared_scenes_epipolar_accuracy() {
             (f.0.reference.to_string(), n - f.0.uncovered.len())
         });
         eprintln!("| {scene} | {n} | {count} | {median:.3} | {reference} | {covered}/{n} |");
-        if must && !(median <= 1.0) {
+        if must && median.partial_cmp(&1.0) != Some(std::cmp::Ordering::Less) {
             failures.push(format!("{scene}: {median:.3} px"));
         }
     }

@@ -119,6 +119,46 @@ pub fn world_from_colmap(qvec_wxyz: [f64; 4], tvec: [f64; 3]) -> DAffine3 {
     camera_from_world.inverse()
 }
 
+/// The fundamental matrix `F` with `x_b^T F x_a = 0` for pixels `x_a` of camera `a` and
+/// `x_b` of camera `b`, from their intrinsics and `world_from_camera` poses.
+pub fn fundamental_from_poses(
+    k_a: &Pinhole,
+    world_from_a: &DAffine3,
+    k_b: &Pinhole,
+    world_from_b: &DAffine3,
+) -> DMat3 {
+    // b_from_a = b_from_world * world_from_a; x_b = R x_a + t.
+    let b_from_a = world_from_b.inverse() * *world_from_a;
+    let (r, t) = (b_from_a.matrix3, b_from_a.translation);
+    let t_cross = DMat3::from_cols(
+        DVec3::new(0.0, t.z, -t.y),
+        DVec3::new(-t.z, 0.0, t.x),
+        DVec3::new(t.y, -t.x, 0.0),
+    );
+    let essential = t_cross * r;
+    let k = |c: &Pinhole| {
+        DMat3::from_cols(
+            DVec3::new(c.fx, 0.0, 0.0),
+            DVec3::new(0.0, c.fy, 0.0),
+            DVec3::new(c.cx, c.cy, 1.0),
+        )
+    };
+    k(k_b).inverse().transpose() * essential * k(k_a).inverse()
+}
+
+/// The symmetric epipolar distance of a match, pixels: the mean of the distances of
+/// `x_b` to the epipolar line `F x_a` and of `x_a` to `F^T x_b`.
+pub fn symmetric_epipolar_distance(f: &DMat3, x_a: [f64; 2], x_b: [f64; 2]) -> f64 {
+    let a = DVec3::new(x_a[0], x_a[1], 1.0);
+    let b = DVec3::new(x_b[0], x_b[1], 1.0);
+    let line_b = *f * a;
+    let line_a = f.transpose() * b;
+    let err = b.dot(line_b).abs();
+    let d_b = err / line_b.truncate().length().max(f64::MIN_POSITIVE);
+    let d_a = err / line_a.truncate().length().max(f64::MIN_POSITIVE);
+    0.5 * (d_a + d_b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -198,44 +238,4 @@ mod tests {
         assert!((half.cy - (189.0 - 1.0) / 2.0).abs() < 1e-12);
         assert!((half.fx - 200.0).abs() < 1e-12);
     }
-}
-
-/// The fundamental matrix `F` with `x_b^T F x_a = 0` for pixels `x_a` of camera `a` and
-/// `x_b` of camera `b`, from their intrinsics and `world_from_camera` poses.
-pub fn fundamental_from_poses(
-    k_a: &Pinhole,
-    world_from_a: &DAffine3,
-    k_b: &Pinhole,
-    world_from_b: &DAffine3,
-) -> DMat3 {
-    // b_from_a = b_from_world * world_from_a; x_b = R x_a + t.
-    let b_from_a = world_from_b.inverse() * *world_from_a;
-    let (r, t) = (b_from_a.matrix3, b_from_a.translation);
-    let t_cross = DMat3::from_cols(
-        DVec3::new(0.0, t.z, -t.y),
-        DVec3::new(-t.z, 0.0, t.x),
-        DVec3::new(t.y, -t.x, 0.0),
-    );
-    let essential = t_cross * r;
-    let k = |c: &Pinhole| {
-        DMat3::from_cols(
-            DVec3::new(c.fx, 0.0, 0.0),
-            DVec3::new(0.0, c.fy, 0.0),
-            DVec3::new(c.cx, c.cy, 1.0),
-        )
-    };
-    k(k_b).inverse().transpose() * essential * k(k_a).inverse()
-}
-
-/// The symmetric epipolar distance of a match, pixels: the mean of the distances of
-/// `x_b` to the epipolar line `F x_a` and of `x_a` to `F^T x_b`.
-pub fn symmetric_epipolar_distance(f: &DMat3, x_a: [f64; 2], x_b: [f64; 2]) -> f64 {
-    let a = DVec3::new(x_a[0], x_a[1], 1.0);
-    let b = DVec3::new(x_b[0], x_b[1], 1.0);
-    let line_b = *f * a;
-    let line_a = f.transpose() * b;
-    let err = b.dot(line_b).abs();
-    let d_b = err / line_b.truncate().length().max(f64::MIN_POSITIVE);
-    let d_a = err / line_a.truncate().length().max(f64::MIN_POSITIVE);
-    0.5 * (d_a + d_b)
 }

@@ -585,7 +585,7 @@ pub fn write_messages(out: &SiftOutput, w: &mut StageWriter) -> Result<(), Pipel
             angle: kp.iter().map(|p| p.angle_deg).collect(),
             response: kp.iter().map(|p| p.response).collect(),
             octave: kp.iter().map(|p| p.octave).collect(),
-            descriptors: f32_bytes(&f.descriptors).into(),
+            descriptors: f32_bytes(&f.descriptors),
         };
         w.write(&camera_topic("sift_triplets", k, "features"), &msg)?;
     }

@@ -14,5 +14,6 @@ pub mod channels;
 pub mod config;
 pub mod formats;
 pub mod geom;
+pub mod nn;
 pub mod runner;
 pub mod stages;

@@ -165,6 +165,11 @@ impl McapLog {
     /// When any of those writes fails; the stage is then not complete.
     pub fn end(&mut self, mut w: StageWriter, checkpoint: &str, step: u64) -> Result<(), LogError> {
         let secs = w.started.elapsed().as_secs_f64();
+        log::info!(
+            "stage `{}` wrote {} messages in {secs:.3} s",
+            w.stage,
+            w.count
+        );
         w.write(STAGE_SECS_TOPIC, &Scalar { step, value: secs })?;
         let end = StageEnd {
             stage: w.stage.name().to_owned(),

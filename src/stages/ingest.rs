@@ -556,6 +556,8 @@ fn ingest_system(
     cfg: Res<IngestConfig>,
     mut log: ResMut<McapLog>,
 ) -> Result<(), PipelineError> {
+    // Opened first, so that the stage's time (/pipeline/stage_secs) covers its work.
+    let mut w = log.begin(Stage::Ingest)?;
     let bar = crate::runner::progress_bar("ingest", None);
     let out = ingest(&cfg, &|| bar.inc(1))?;
     bar.finish_and_clear();
@@ -568,7 +570,6 @@ fn ingest_system(
         out.images.0.first().map_or(0, |i| i.width),
         out.images.0.first().map_or(0, |i| i.height),
     );
-    let mut w = log.begin(Stage::Ingest)?;
     write_messages(&out, &mut w)?;
     log.end(w, "", 0)?;
     out.insert(&mut commands);

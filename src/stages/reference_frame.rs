@@ -206,6 +206,8 @@ fn reference_frame_system(
     triplets: Res<Triplets>,
     mut log: ResMut<McapLog>,
 ) -> Result<(), PipelineError> {
+    // Opened first, so that the stage's time (/pipeline/stage_secs) covers its work.
+    let mut w = log.begin(Stage::ReferenceFrame)?;
     let dup = duplicates(&images);
     for (k, d) in dup.iter().enumerate() {
         if let Some(first) = d {
@@ -233,7 +235,6 @@ fn reference_frame_system(
             s.uncovered
         );
     }
-    let mut w = log.begin(Stage::ReferenceFrame)?;
     w.write(SELECTION_TOPIC, &frame.0)?;
     log.end(w, "", 0)?;
     commands.insert_resource(frame);

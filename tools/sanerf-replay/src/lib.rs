@@ -8,13 +8,19 @@
 //! | every stage file | its topics, as Rerun's MCAP importer maps them | Image, Pinhole, ... |
 //! | `sanerf.Scalar` on `/<stage>/<name>` | `scalars/<stage>/<name>` | `Scalars`, on the `step` timeline |
 //! | `/ingest/camNN/image` + `calibration` | `world/reference/camNN` (+ `/image`) | `Transform3D` (reference pose), `Pinhole`, `Image` |
+//! | `/sift_triplets/camNN/features` | `world/reference/camNN/image/keypoints` | `Points2D` (radius = scale) |
+//! | `/sift_triplets/pairs` | `world/reference/camII/image/matches/camJJ` | `LineStrips2D`: each verified match from its point in image i to its point in image j, drawn over image i |
+//! | `/sift_triplets/pairs` | `sift_triplets/pair_matrix` | `Image` (L16): verified matches of each pair |
+//! | `/reference_frame/selection` | `reference_frame/hops` | `Scalars` per frame index, on the `frame` timeline |
 //!
 //! Crashed (truncated) stage files are read up to their first damaged record.
 
 use std::path::{Path, PathBuf};
 
 use prost::Message as _;
-use sanerf::channels::proto::{ImageManifest, Scalar};
+use sanerf::channels::proto::{
+    ImageManifest, PairMatches, ReferenceSelection, Scalar, SiftFeatures,
+};
 use sanerf::channels::{OwnedMessage, scan};
 
 /// What a replay logged, for the report and the tests.
@@ -30,6 +36,10 @@ pub struct Summary {
     pub images: usize,
     /// Pinholes logged.
     pub pinholes: usize,
+    /// Keypoint sets logged.
+    pub keypoint_sets: usize,
+    /// Pair match-line sets logged.
+    pub match_sets: usize,
 }
 
 /// The stage files of a run folder, in stage order (checkpoints excluded).
@@ -75,6 +85,8 @@ fn log_messages(
     messages: &[OwnedMessage],
     summary: &mut Summary,
 ) -> anyhow::Result<()> {
+    // Keypoints per camera, for the match lines (the features precede the pairs in the file).
+    let mut keypoints: Vec<Vec<[f32; 2]>> = Vec::new();
     let manifest = messages
         .iter()
         .find(|m| m.schema == "sanerf.ImageManifest")
@@ -135,6 +147,73 @@ fn log_messages(
                         ),
                     )?;
                 }
+            }
+            "sanerf.SiftFeatures" => {
+                let f = SiftFeatures::decode(m.data.as_slice())?;
+                // OpenCV pixel centres are integers; Rerun's are at +0.5.
+                let xy: Vec<[f32; 2]> =
+                    f.x.iter()
+                        .zip(&f.y)
+                        .map(|(x, y)| [x + 0.5, y + 0.5])
+                        .collect();
+                let radii: Vec<f32> = f.size.iter().map(|s| s / 2.0).collect();
+                rec.set_time_sequence("step", 0);
+                let entity = format!("world/reference/cam{:02}/image/keypoints", f.camera);
+                rec.log(entity, &rerun::Points2D::new(xy.clone()).with_radii(radii))?;
+                let k = f.camera as usize;
+                if keypoints.len() <= k {
+                    keypoints.resize(k + 1, Vec::new());
+                }
+                keypoints[k] = xy;
+                summary.keypoint_sets += 1;
+            }
+            "sanerf.PairMatches" => {
+                let p = PairMatches::decode(m.data.as_slice())?;
+                let n = p.pairs.iter().map(|q| q.j as usize + 1).max().unwrap_or(0);
+                let mut matrix = vec![0u16; n * n];
+                for q in &p.pairs {
+                    let (i, j) = (q.i as usize, q.j as usize);
+                    let lines: Vec<[[f32; 2]; 2]> = q
+                        .kp_i
+                        .iter()
+                        .zip(&q.kp_j)
+                        .zip(&q.inlier)
+                        .filter(|(_, ok)| **ok)
+                        .filter_map(|((a, b), _)| {
+                            Some([
+                                *keypoints.get(i)?.get(*a as usize)?,
+                                *keypoints.get(j)?.get(*b as usize)?,
+                            ])
+                        })
+                        .collect();
+                    let count = u16::try_from(lines.len()).unwrap_or(u16::MAX);
+                    matrix[i * n + j] = count;
+                    matrix[j * n + i] = count;
+                    if !lines.is_empty() {
+                        let entity = format!("world/reference/cam{i:02}/image/matches/cam{j:02}");
+                        rec.log(entity, &rerun::LineStrips2D::new(lines))?;
+                        summary.match_sets += 1;
+                    }
+                }
+                if n > 0 {
+                    let image = rerun::Image::from_elements(
+                        &matrix,
+                        [n as u32, n as u32],
+                        rerun::ColorModel::L,
+                    );
+                    rec.log("sift_triplets/pair_matrix", &image)?;
+                }
+            }
+            "sanerf.ReferenceSelection" => {
+                let s = ReferenceSelection::decode(m.data.as_slice())?;
+                for (k, hops) in s.hops.iter().enumerate() {
+                    rec.set_time_sequence("frame", k as i64);
+                    rec.log(
+                        "reference_frame/hops",
+                        &rerun::Scalars::single(f64::from(*hops)),
+                    )?;
+                }
+                rec.reset_time();
             }
             _ => {}
         }

@@ -36,11 +36,14 @@ fn replays_a_run_into_an_rrd() {
     let summary = sanerf_replay::replay(&rec, &run_dir, true).unwrap();
     rec.flush_blocking().unwrap();
     drop(rec);
-    assert_eq!(summary.files, 1);
+    assert_eq!(summary.files, 3, "ingest, sift_triplets, reference_frame");
     assert_eq!(summary.damaged, 0);
     assert_eq!(summary.images, 20, "{summary:?}");
     assert_eq!(summary.pinholes, 20, "{summary:?}");
-    assert_eq!(summary.scalars, 1, "{summary:?}");
+    // Three stage durations, and the hops of the 20 frames.
+    assert_eq!(summary.scalars, 3 + 20, "{summary:?}");
+    assert_eq!(summary.keypoint_sets, 20, "{summary:?}");
+    assert!(summary.match_sets > 20, "{summary:?}");
     let bytes = std::fs::read(&rrd).unwrap();
     assert!(
         bytes.len() > 20 * 64 * 48 * 3 / 4,

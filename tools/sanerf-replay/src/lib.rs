@@ -214,6 +214,7 @@ fn log_messages(
                     )?;
                 }
                 rec.reset_time();
+                summary.scalars += s.hops.len();
             }
             _ => {}
         }

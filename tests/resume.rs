@@ -12,16 +12,6 @@ use common::{Synthetic, pipeline, run, sanerf_run, temp_dir};
 use sanerf::channels::{OwnedMessage, STAGE_SECS_TOPIC, read_stage, read_stage_file, scan};
 use sanerf::stages::Stage;
 
-/// The stage's payloads, without the one that holds a wall-clock duration.
-fn payloads(path: &Path) -> Vec<OwnedMessage> {
-    let record = read_stage_file(path, Stage::Ingest, None).unwrap_or_else(|e| panic!("{e}"));
-    record
-        .messages
-        .into_iter()
-        .filter(|m| m.topic != STAGE_SECS_TOPIC)
-        .collect()
-}
-
 /// A tiny deterministic PRNG (SplitMix64), so the kill moments are seeded.
 struct Rng(u64);
 impl Rng {
@@ -268,7 +258,7 @@ fn only_and_from_reuse_earlier_stages() {
             .status
             .success()
     );
-    let first = payloads(&file);
+    let first = stage_payloads(&run_dir, Stage::Ingest);
     // --only ingest recomputes ingest, with the same payloads.
     let out = run(&[pipe.to_str().unwrap(), "--run-dir", rd, "--only", "ingest"]);
     assert!(
@@ -276,7 +266,7 @@ fn only_and_from_reuse_earlier_stages() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert_eq!(payloads(&file), first);
+    assert_eq!(stage_payloads(&run_dir, Stage::Ingest), first);
     // --from sift_triplets restores ingest untouched and computes sift_triplets.
     let before = std::fs::read(&file).unwrap();
     let out = run(&[

@@ -208,3 +208,38 @@ fn read_json(path: &Path) -> Result<serde_json::Value, FormatError> {
     serde_json::from_str(&read_text(path)?)
         .map_err(|e| FormatError::invalid(path, format!("not valid JSON: {e}")))
 }
+
+/// A JSON scene file's root and its `frames` array.
+fn json_frames(path: &Path) -> Result<(serde_json::Value, Vec<serde_json::Value>), FormatError> {
+    let json = read_json(path)?;
+    let Some(frames) = json
+        .get("frames")
+        .and_then(serde_json::Value::as_array)
+        .cloned()
+    else {
+        return Err(FormatError::invalid(path, "has no `frames` array"));
+    };
+    Ok((json, frames))
+}
+
+/// The first three rows of a JSON matrix of four finite numbers per row (`key` names it in errors).
+fn rows_3x4(value: Option<&serde_json::Value>, key: &str) -> Result<[[f64; 4]; 3], String> {
+    let Some(m) = value.and_then(serde_json::Value::as_array) else {
+        return Err(format!("`{key}` is missing"));
+    };
+    let mut rows = [[0.0; 4]; 3];
+    for (r, row) in rows.iter_mut().enumerate() {
+        let vals = m
+            .get(r)
+            .and_then(serde_json::Value::as_array)
+            .filter(|v| v.len() == 4);
+        let vals = vals.ok_or_else(|| format!("`{key}` must have rows of 4 numbers"))?;
+        for (c, v) in vals.iter().enumerate() {
+            row[c] = v
+                .as_f64()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| format!("{key}[{r}][{c}] is not a number"))?;
+        }
+    }
+    Ok(rows)
+}

@@ -5,15 +5,12 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::{FormatError, Frame, read_json};
+use super::{FormatError, Frame, json_frames, rows_3x4};
 use crate::geom::{Pinhole, affine_from_rows};
 
 pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
-    let json = read_json(path)?;
+    let (_, frames) = json_frames(path)?;
     let root = path.parent().unwrap_or(Path::new("."));
-    let Some(frames) = json.get("frames").and_then(Value::as_array) else {
-        return Err(FormatError::invalid(path, "has no `frames` array"));
-    };
     frames
         .iter()
         .enumerate()
@@ -29,24 +26,7 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
                 .get("file")
                 .and_then(Value::as_str)
                 .ok_or_else(|| bad("`file` is missing".into()))?;
-            let c2w = f
-                .get("c2w")
-                .and_then(Value::as_array)
-                .filter(|r| r.len() == 3)
-                .ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
-            let mut rows = [[0.0; 4]; 3];
-            for (r, row) in rows.iter_mut().enumerate() {
-                let vals = c2w[r]
-                    .as_array()
-                    .filter(|v| v.len() == 4)
-                    .ok_or_else(|| bad("`c2w` must be 3x4".into()))?;
-                for (c, v) in vals.iter().enumerate() {
-                    row[c] = v
-                        .as_f64()
-                        .filter(|x| x.is_finite())
-                        .ok_or_else(|| bad(format!("c2w[{r}][{c}] is not a number")))?;
-                }
-            }
+            let rows = rows_3x4(f.get("c2w"), "c2w").map_err(bad)?;
             let (width, height) = (num("width")?, num("height")?);
             if width < 1.0
                 || height < 1.0

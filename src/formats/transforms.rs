@@ -7,15 +7,12 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::{FormatError, Frame, IMAGE_EXTENSIONS, read_json};
+use super::{FormatError, Frame, IMAGE_EXTENSIONS, json_frames, rows_3x4};
 use crate::geom::{Pinhole, affine_from_rows, opencv_from_opengl};
 
 pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
-    let json = read_json(path)?;
+    let (json, frames) = json_frames(path)?;
     let root = path.parent().unwrap_or(Path::new("."));
-    let Some(frames) = json.get("frames").and_then(Value::as_array) else {
-        return Err(FormatError::invalid(path, "has no `frames` array"));
-    };
     frames
         .iter()
         .enumerate()
@@ -26,21 +23,7 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
             };
             let image =
                 resolve_image(root, file).ok_or_else(|| bad(format!("image {file} not found")))?;
-            let m = frame
-                .get("transform_matrix")
-                .and_then(Value::as_array)
-                .ok_or_else(|| bad("no `transform_matrix`".into()))?;
-            let mut rows = [[0.0; 4]; 3];
-            for (r, row) in rows.iter_mut().enumerate() {
-                let vals = m.get(r).and_then(Value::as_array).filter(|v| v.len() == 4);
-                let vals = vals
-                    .ok_or_else(|| bad("`transform_matrix` must be 4x4 (or 3x4) numbers".into()))?;
-                for (c, v) in vals.iter().enumerate() {
-                    row[c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
-                        bad(format!("transform_matrix[{r}][{c}] is not a number"))
-                    })?;
-                }
-            }
+            let rows = rows_3x4(frame.get("transform_matrix"), "transform_matrix").map_err(bad)?;
             let intrinsics = intrinsics(&json, frame, &image).map_err(bad)?;
             Ok(Frame {
                 path: image,

@@ -78,6 +78,9 @@ pub struct SiftTripletsConfig {
     pub ratio: f64,
     /// Keep only matches that are also each other's best match in the other direction.
     pub mutual: bool,
+    /// Drop matches whose distance exceeds this factor times `max(the pair's smallest match
+    /// distance, 10)`; 0 disables it (the paper's code: 5).
+    pub max_distance_factor: f64,
     /// Geometric verification.
     pub verification: Verification,
     /// RANSAC threshold for the fundamental matrix, pixels.
@@ -98,6 +101,7 @@ impl Default for SiftTripletsConfig {
             sigma: 1.6,
             ratio: 0.75,
             mutual: false,
+            max_distance_factor: 0.0,
             verification: Verification::Fundamental,
             ransac_px: 1.0,
             ransac_confidence: 0.999,
@@ -127,6 +131,12 @@ impl SiftTripletsConfig {
         }
         if !(self.ratio > 0.0 && self.ratio <= 1.0) {
             return bad("ratio", format!("must be in (0, 1], got {}", self.ratio));
+        }
+        if !(self.max_distance_factor >= 0.0 && self.max_distance_factor.is_finite()) {
+            return bad(
+                "max_distance_factor",
+                format!("must be >= 0, got {}", self.max_distance_factor),
+            );
         }
         if !(self.ransac_px > 0.0 && self.ransac_px.is_finite()) {
             return bad("ransac_px", format!("must be > 0, got {}", self.ransac_px));
@@ -416,6 +426,13 @@ pub fn match_pair(
     let mut matches = ratio_matches(&knn, cfg.ratio);
     if cfg.mutual {
         matches.retain(|[qa, tb]| knn.reverse.get(*tb as usize) == Some(qa));
+    }
+    if cfg.max_distance_factor > 0.0 {
+        // The paper code's cap: factor * max(smallest distance, 10).
+        let distance = |m: &[u32; 2]| knn.best[m[0] as usize].1;
+        let smallest = matches.iter().map(distance).fold(f32::INFINITY, f32::min);
+        let cap = cfg.max_distance_factor as f32 * smallest.max(10.0);
+        matches.retain(|m| distance(m) <= cap);
     }
     let mut inlier = vec![false; matches.len()];
     // A duplicate pair has no epipolar geometry: keep its matches, verify none.
@@ -894,6 +911,38 @@ mod tests {
         out.iter()
             .map(|p| p.get(0).map_or(-1, |m| m.train_idx))
             .collect()
+    }
+
+    #[test]
+    fn distance_cap_keeps_only_close_matches() {
+        let (a, b) = (features(5, 200), features(6, 200));
+        let cfg = SiftTripletsConfig {
+            ratio: 1.0,
+            verification: Verification::None,
+            min_pair_matches: 0,
+            ..SiftTripletsConfig::default()
+        };
+        let all = match_pair(0, 1, &a, &b, (64, 48), false, &cfg).unwrap();
+        let capped = SiftTripletsConfig {
+            max_distance_factor: 1.05,
+            ..cfg
+        };
+        let kept = match_pair(0, 1, &a, &b, (64, 48), false, &capped).unwrap();
+        let knn = knn2(&a, &b);
+        let smallest = knn.best.iter().map(|b| b.1).fold(f32::INFINITY, f32::min);
+        assert!(
+            !kept.matches.is_empty() && kept.matches.len() < all.matches.len(),
+            "{} of {}",
+            kept.matches.len(),
+            all.matches.len()
+        );
+        for m in &kept.matches {
+            assert!(knn.best[m[0] as usize].1 <= 1.05 * smallest.max(10.0));
+        }
+        assert!(
+            kept.inlier.iter().all(|&ok| ok),
+            "verification none keeps every match"
+        );
     }
 
     #[test]

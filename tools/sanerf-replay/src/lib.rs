@@ -10,6 +10,7 @@
 //! | `/ingest/camNN/image` + `calibration` | `world/reference/camNN` (+ `/image`) | `Transform3D` (reference pose), `Pinhole`, `Image` |
 //! | `/sift_triplets/camNN/features` | `world/reference/camNN/image/keypoints` | `Points2D` (radius = scale) |
 //! | `/sift_triplets/pairs` | `world/reference/camII/image/matches/camJJ` | `LineStrips2D`: each verified match from its point in image i to its point in image j, drawn over image i |
+//! | `/sift_triplets/triplets` | `world/reference/camRR/image/triplets/camII_camJJ` | `LineStrips2D`: for each triplet anchored at the reference frame R, each correspondence as the strip R -> I -> J of its points |
 //! | `/sift_triplets/pairs` | `sift_triplets/pair_matrix` | `Image` (L16): verified matches of each pair |
 //! | `/reference_frame/selection` | `reference_frame/hops` | `Scalars` per frame index, on the `frame` timeline |
 //!
@@ -19,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 use prost::Message as _;
 use sanerf::channels::proto::{
-    ImageManifest, PairMatches, ReferenceSelection, Scalar, SiftFeatures,
+    ImageManifest, PairMatches, ReferenceSelection, Scalar, SiftFeatures, TripletMatches,
 };
 use sanerf::channels::{OwnedMessage, scan};
 
@@ -40,6 +41,8 @@ pub struct Summary {
     pub keypoint_sets: usize,
     /// Pair match-line sets logged.
     pub match_sets: usize,
+    /// Triplet line sets logged (those anchored at the reference frame).
+    pub triplet_sets: usize,
 }
 
 /// The stage files of a run folder, in stage order (checkpoints excluded).
@@ -65,17 +68,27 @@ pub fn replay(
     native: bool,
 ) -> anyhow::Result<Summary> {
     let mut summary = Summary::default();
+    let mut scans = Vec::new();
     for path in stage_files(run_dir)? {
         let bytes = std::fs::read(&path)?;
         if native {
             rec.log_file_from_path(&path, None, false)?;
         }
-        let s = scan(&bytes);
+        scans.push(scan(&bytes));
+    }
+    // The reference frame (a later file) picks the triplets to draw.
+    let reference = scans
+        .iter()
+        .flat_map(|s| &s.messages)
+        .find(|m| m.schema == "sanerf.ReferenceSelection")
+        .and_then(|m| ReferenceSelection::decode(m.data.as_slice()).ok())
+        .map(|s| s.reference);
+    for s in &scans {
         summary.files += 1;
         if s.end.is_none() {
             summary.damaged += 1;
         }
-        log_messages(rec, &s.messages, &mut summary)?;
+        log_messages(rec, &s.messages, reference, &mut summary)?;
     }
     Ok(summary)
 }
@@ -83,6 +96,7 @@ pub fn replay(
 fn log_messages(
     rec: &rerun::RecordingStream,
     messages: &[OwnedMessage],
+    reference: Option<u32>,
     summary: &mut Summary,
 ) -> anyhow::Result<()> {
     // Keypoints per camera, for the match lines (the features precede the pairs in the file).
@@ -202,6 +216,28 @@ fn log_messages(
                         rerun::ColorModel::L,
                     );
                     rec.log("sift_triplets/pair_matrix", &image)?;
+                }
+            }
+            "sanerf.TripletMatches" => {
+                let t = TripletMatches::decode(m.data.as_slice())?;
+                for q in t.triplets.iter().filter(|q| Some(q.anchor) == reference) {
+                    let point =
+                        |k: u32, kp: u32| keypoints.get(k as usize)?.get(kp as usize).copied();
+                    let strips: Vec<Vec<[f32; 2]>> = (0..q.kp_anchor.len())
+                        .filter_map(|c| {
+                            Some(vec![
+                                point(q.anchor, q.kp_anchor[c])?,
+                                point(q.i, q.kp_i[c])?,
+                                point(q.j, q.kp_j[c])?,
+                            ])
+                        })
+                        .collect();
+                    let entity = format!(
+                        "world/reference/cam{:02}/image/triplets/cam{:02}_cam{:02}",
+                        q.anchor, q.i, q.j
+                    );
+                    rec.log(entity, &rerun::LineStrips2D::new(strips))?;
+                    summary.triplet_sets += 1;
                 }
             }
             "sanerf.ReferenceSelection" => {

@@ -44,6 +44,7 @@ fn replays_a_run_into_an_rrd() {
     assert_eq!(summary.scalars, 3 + 20, "{summary:?}");
     assert_eq!(summary.keypoint_sets, 20, "{summary:?}");
     assert!(summary.match_sets > 20, "{summary:?}");
+    assert!(summary.triplet_sets > 0, "{summary:?}");
     let bytes = std::fs::read(&rrd).unwrap();
     assert!(
         bytes.len() > 20 * 64 * 48 * 3 / 4,

@@ -371,11 +371,24 @@ fn latest_run(runs: &Path, name: &str) -> Result<PathBuf, RunError> {
             p.is_dir()
                 && p.file_name()
                     .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.contains(&suffix))
+                    .is_some_and(|n| is_run_of(n, &suffix))
         })
         .collect();
     dirs.sort();
     dirs.pop().ok_or_else(none)
+}
+
+/// Whether the folder name `dir` is `<id>-<name>` or `<id>-<name>-<counter>` (`suffix` is `-<name>`).
+fn is_run_of(dir: &str, suffix: &str) -> bool {
+    let base = match dir.rsplit_once('-') {
+        Some((head, counter))
+            if !counter.is_empty() && counter.bytes().all(|b| b.is_ascii_digit()) =>
+        {
+            head
+        }
+        _ => dir,
+    };
+    dir.ends_with(suffix) || base.ends_with(suffix)
 }
 
 /// Days since 1970-01-01 to (year, month, day), proleptic Gregorian (H. Hinnant's algorithm).
@@ -394,6 +407,14 @@ fn civil_from_days(z: i64) -> (i64, u32, u32) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_are_matched_by_their_exact_name() {
+        assert!(is_run_of("20261214-053758-quickstart", "-quickstart"));
+        assert!(is_run_of("20261214-053758-quickstart-2", "-quickstart"));
+        assert!(!is_run_of("20261214-053758-quickstart2", "-quickstart"));
+        assert!(!is_run_of("20261214-053758-fern", "-quickstart"));
+    }
 
     #[test]
     fn civil_dates() {

@@ -14,6 +14,7 @@ pub mod channels;
 pub mod config;
 pub mod formats;
 pub mod geom;
+pub mod metrics;
 pub mod nn;
 pub mod runner;
 pub mod stages;

@@ -17,7 +17,7 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 #[test]
 fn pure_layers_have_no_ecs_or_io_crates() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for layer in ["geom", "nn", "render"] {
+    for layer in ["geom", "metrics", "nn", "render"] {
         let dir = root.join("src").join(layer);
         if !dir.exists() {
             continue;

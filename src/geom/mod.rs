@@ -10,6 +10,8 @@
 //!   (+x right, +y up, +z back) by [`opencv_from_opengl`], LLFF
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
+pub mod sim3;
+
 use glam::{DAffine3, DMat3, DVec3};
 use serde::{Deserialize, Serialize};
 

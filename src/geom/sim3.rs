@@ -1,0 +1,152 @@
+//! Sim(3) alignment (Umeyama 1991) and the trajectory errors of the evaluation
+//! protocol (DESIGN.md §4): ATE as the RMSE (and mean) of camera centres after
+//! alignment, as evo's `evo_ape -as`, and rotation errors after alignment.
+
+use glam::{DAffine3, DMat3, DVec3};
+
+/// `p -> scale * rotation * p + translation`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sim3 {
+    /// Scale.
+    pub scale: f64,
+    /// Rotation (proper: det = +1).
+    pub rotation: DMat3,
+    /// Translation.
+    pub translation: DVec3,
+}
+
+impl Sim3 {
+    /// Applies the transform to a point.
+    pub fn transform_point(&self, p: DVec3) -> DVec3 {
+        self.scale * (self.rotation * p) + self.translation
+    }
+}
+
+/// The Sim(3) minimising `sum |dst_i - (s R src_i + t)|^2`; `None` with fewer than 3 points
+/// or when `src` has no spread.
+pub fn umeyama(src: &[DVec3], dst: &[DVec3]) -> Option<Sim3> {
+    let n = src.len();
+    if n < 3 || dst.len() != n {
+        return None;
+    }
+    let mean = |v: &[DVec3]| v.iter().copied().sum::<DVec3>() / n as f64;
+    let (mu_s, mu_d) = (mean(src), mean(dst));
+    let mut cov = nalgebra::Matrix3::<f64>::zeros();
+    let mut var_s = 0.0;
+    for (s, d) in src.iter().zip(dst) {
+        let (xs, xd) = (*s - mu_s, *d - mu_d);
+        cov += nalgebra::Vector3::new(xd.x, xd.y, xd.z)
+            * nalgebra::Vector3::new(xs.x, xs.y, xs.z).transpose();
+        var_s += xs.length_squared();
+    }
+    cov /= n as f64;
+    var_s /= n as f64;
+    if var_s <= f64::EPSILON {
+        return None;
+    }
+    let svd = cov.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut s = nalgebra::Matrix3::<f64>::identity();
+    if u.determinant() * v_t.determinant() < 0.0 {
+        s[(2, 2)] = -1.0;
+    }
+    let r = u * s * v_t;
+    let scale = (nalgebra::Matrix3::from_diagonal(&svd.singular_values) * s).trace() / var_s;
+    let rotation = DMat3::from_cols(
+        DVec3::new(r[(0, 0)], r[(1, 0)], r[(2, 0)]),
+        DVec3::new(r[(0, 1)], r[(1, 1)], r[(2, 1)]),
+        DVec3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]),
+    );
+    let translation = mu_d - scale * (rotation * mu_s);
+    Some(Sim3 {
+        scale,
+        rotation,
+        translation,
+    })
+}
+
+/// Trajectory errors of estimated poses against reference poses, paired by index.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryError {
+    /// The Sim(3) taking estimated centres onto the reference.
+    pub alignment: Sim3,
+    /// RMSE of the aligned camera centres (evo's APE translation RMSE with `-as`).
+    pub ate_rmse: f64,
+    /// Mean of the aligned centre errors.
+    pub ate_mean: f64,
+    /// Per camera, the angle in degrees between the reference rotation and the aligned estimate.
+    pub rotation_error_deg: Vec<f64>,
+}
+
+/// Aligns the estimated camera centres to the reference ones with [`umeyama`] and measures
+/// the errors; `None` when fewer than 3 poses or the estimated centres have no spread.
+pub fn trajectory_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Option<TrajectoryError> {
+    let centres =
+        |poses: &[DAffine3]| -> Vec<DVec3> { poses.iter().map(|p| p.translation).collect() };
+    let (r, e) = (centres(reference), centres(estimate));
+    let alignment = umeyama(&e, &r)?;
+    let errors: Vec<f64> = e
+        .iter()
+        .zip(&r)
+        .map(|(e, r)| (alignment.transform_point(*e) - *r).length())
+        .collect();
+    let n = errors.len() as f64;
+    let ate_rmse = (errors.iter().map(|d| d * d).sum::<f64>() / n).sqrt();
+    let ate_mean = errors.iter().sum::<f64>() / n;
+    let rotation_error_deg = reference
+        .iter()
+        .zip(estimate)
+        .map(|(r, e)| {
+            let delta = r.matrix3.transpose() * alignment.rotation * e.matrix3;
+            let cos =
+                ((delta.x_axis.x + delta.y_axis.y + delta.z_axis.z - 1.0) / 2.0).clamp(-1.0, 1.0);
+            cos.acos().to_degrees()
+        })
+        .collect();
+    Some(TrajectoryError {
+        alignment,
+        ate_rmse,
+        ate_mean,
+        rotation_error_deg,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DQuat;
+
+    #[test]
+    fn recovers_a_known_similarity_exactly() {
+        let src: Vec<DVec3> = (0..8)
+            .map(|i| {
+                DVec3::new(
+                    f64::from(i).sin() * 3.0,
+                    f64::from(i) * 0.7,
+                    f64::from(i * i) * 0.1,
+                )
+            })
+            .collect();
+        let rot = DQuat::from_euler(glam::EulerRot::XYZ, 0.4, -1.1, 2.0);
+        let truth = Sim3 {
+            scale: 3.5,
+            rotation: DMat3::from_quat(rot),
+            translation: DVec3::new(-1.0, 4.0, 0.5),
+        };
+        let dst: Vec<DVec3> = src.iter().map(|p| truth.transform_point(*p)).collect();
+        let got = umeyama(&src, &dst).unwrap_or_else(|| panic!("no alignment"));
+        assert!((got.scale - 3.5).abs() < 1e-10, "{got:?}");
+        assert!(got.rotation.abs_diff_eq(truth.rotation, 1e-10), "{got:?}");
+        assert!(
+            got.translation.abs_diff_eq(truth.translation, 1e-9),
+            "{got:?}"
+        );
+    }
+
+    #[test]
+    fn degenerate_input_gives_none() {
+        let p = vec![DVec3::ONE; 4];
+        assert!(umeyama(&p, &p).is_none());
+        assert!(umeyama(&p[..2], &p[..2]).is_none());
+    }
+}

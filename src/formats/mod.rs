@@ -5,6 +5,7 @@
 //! Image pixels are decoded by [`image_file`].
 
 mod colmap;
+pub mod export;
 pub mod image_file;
 mod llff;
 pub mod npy;

@@ -10,6 +10,7 @@
 //!   (+x right, +y up, +z back) by [`opencv_from_opengl`], LLFF
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
+pub mod euler;
 pub mod sim3;
 
 use glam::{DAffine3, DMat3, DVec3};

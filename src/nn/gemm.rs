@@ -4,68 +4,137 @@
     reason = "matrixmultiply's sgemm takes raw pointers and strides"
 )]
 
-/// `out (n x m) = a (n x k) * b^T`, with `b` given as `m x k`, all row-major and contiguous.
+/// How an operand is stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// Stored as the matrix itself, row-major.
+    Normal,
+    /// Stored as its transpose, row-major.
+    Transposed,
+}
+
+/// `out (m x n) = alpha * op(a) (m x k) * op(b) (k x n) + beta * out`, all row-major and
+/// contiguous; `op` reads an operand as stored or transposed.
+///
+/// # Panics
+/// When a slice's length does not match its shape.
+#[expect(clippy::too_many_arguments, reason = "the BLAS signature, named")]
+pub fn gemm(
+    a: &[f32],
+    a_layout: Layout,
+    b: &[f32],
+    b_layout: Layout,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    beta: f32,
+    out: &mut [f32],
+) {
+    assert_eq!(a.len(), m * k, "a is not {m}x{k}");
+    assert_eq!(b.len(), k * n, "b is not {k}x{n}");
+    assert_eq!(out.len(), m * n, "out is not {m}x{n}");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        out.iter_mut().for_each(|v| *v *= beta);
+        return;
+    }
+    let (rsa, csa) = match a_layout {
+        Layout::Normal => (k as isize, 1),
+        Layout::Transposed => (1, m as isize),
+    };
+    let (rsb, csb) = match b_layout {
+        Layout::Normal => (n as isize, 1),
+        Layout::Transposed => (1, k as isize),
+    };
+    // SAFETY: the asserts above give `a` exactly m*k elements, `b` k*n and `out` m*n. With the
+    // strides chosen for each layout, every index sgemm forms, i*rs + j*cs for i, j inside the
+    // operand's shape, lies in 0..len of its slice. `out` is a unique borrow, so it aliases
+    // neither input.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            alpha,
+            a.as_ptr(),
+            rsa,
+            csa,
+            b.as_ptr(),
+            rsb,
+            csb,
+            beta,
+            out.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// `out (n x m) = a (n x k) * b^T`, with `b` given as `m x k`.
 ///
 /// # Panics
 /// When a slice's length does not match its shape.
 pub fn matmul_abt(a: &[f32], b: &[f32], n: usize, m: usize, k: usize, out: &mut [f32]) {
-    assert_eq!(a.len(), n * k, "a is not {n}x{k}");
-    assert_eq!(b.len(), m * k, "b is not {m}x{k}");
-    assert_eq!(out.len(), n * m, "out is not {n}x{m}");
-    if n == 0 || m == 0 {
-        return;
-    }
-    if k == 0 {
-        out.fill(0.0);
-        return;
-    }
-    let (mi, ki) = (m as isize, k as isize);
-    // SAFETY: the asserts above make `a` n x k with row stride k, `b` m x k with row stride k
-    // (read as its transpose: k x m with row stride 1 and column stride k), and `out` n x m
-    // with row stride m; every index sgemm forms stays inside these slices, which do not alias
-    // (`out` is a unique borrow). beta = 0 means `out` is only written.
-    unsafe {
-        matrixmultiply::sgemm(
-            n,
-            k,
-            m,
-            1.0,
-            a.as_ptr(),
-            ki,
-            1,
-            b.as_ptr(),
-            1,
-            ki,
-            0.0,
-            out.as_mut_ptr(),
-            mi,
-            1,
-        );
-    }
+    gemm(
+        a,
+        Layout::Normal,
+        b,
+        Layout::Transposed,
+        n,
+        k,
+        m,
+        1.0,
+        0.0,
+        out,
+    );
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn naive(a: &[f32], at: bool, b: &[f32], bt: bool, m: usize, k: usize, n: usize) -> Vec<f32> {
+        let ga = |i: usize, t: usize| if at { a[t * m + i] } else { a[i * k + t] };
+        let gb = |t: usize, j: usize| if bt { b[j * k + t] } else { b[t * n + j] };
+        (0..m * n)
+            .map(|p| (0..k).map(|t| ga(p / n, t) * gb(t, p % n)).sum())
+            .collect()
+    }
+
     #[test]
-    fn matches_the_naive_product() {
-        let (n, m, k) = (7, 5, 13);
-        let a: Vec<f32> = (0..n * k)
+    fn every_layout_matches_the_naive_product() {
+        let (m, k, n) = (7, 13, 5);
+        let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.25)
             .collect();
-        let b: Vec<f32> = (0..m * k)
+        let b: Vec<f32> = (0..k * n)
             .map(|i| ((i * 17 % 7) as f32 - 3.0) * 0.5)
             .collect();
-        let mut out = vec![f32::NAN; n * m];
-        matmul_abt(&a, &b, n, m, k, &mut out);
-        for r in 0..n {
-            for c in 0..m {
-                let want: f32 = (0..k).map(|t| a[r * k + t] * b[c * k + t]).sum();
+        for (la, lb) in [
+            (Layout::Normal, Layout::Normal),
+            (Layout::Transposed, Layout::Normal),
+            (Layout::Normal, Layout::Transposed),
+            (Layout::Transposed, Layout::Transposed),
+        ] {
+            let mut out = vec![1.0; m * n];
+            gemm(&a, la, &b, lb, m, k, n, 1.0, 0.5, &mut out);
+            let want = naive(
+                &a,
+                la == Layout::Transposed,
+                &b,
+                lb == Layout::Transposed,
+                m,
+                k,
+                n,
+            );
+            for (p, (got, want)) in out.iter().zip(&want).enumerate() {
                 assert!(
-                    (out[r * m + c] - want).abs() < 1e-4,
-                    "({r}, {c}): {} != {want}",
-                    out[r * m + c]
+                    (got - (want + 0.5)).abs() < 1e-4,
+                    "{la:?} {lb:?} [{p}]: {got} != {}",
+                    want + 0.5
                 );
             }
         }

@@ -16,5 +16,6 @@ pub mod formats;
 pub mod geom;
 pub mod metrics;
 pub mod nn;
+pub mod render;
 pub mod runner;
 pub mod stages;

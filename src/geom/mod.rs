@@ -11,6 +11,7 @@
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
 pub mod euler;
+pub mod rays;
 pub mod sim3;
 
 use glam::{DAffine3, DMat3, DVec3};

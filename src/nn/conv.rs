@@ -1,0 +1,302 @@
+//! Conv2d (stride 2, zero padding `(k - 1) / 2`, as the pose net's layers) by im2col + GEMM,
+//! and global average pooling, each with its backward pass. Tensors are one image, CHW.
+
+use super::gemm::{Layout, gemm};
+
+/// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Conv2d {
+    /// Input channels.
+    pub inputs: usize,
+    /// Output channels.
+    pub outputs: usize,
+    /// Kernel size (odd).
+    pub kernel: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Weights.
+    pub weight: Vec<f32>,
+    /// Biases.
+    pub bias: Vec<f32>,
+}
+
+/// Gradients of a [`Conv2d`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Conv2dGrad {
+    /// With respect to the input image.
+    pub input: Vec<f32>,
+    /// With respect to the weights.
+    pub weight: Vec<f32>,
+    /// With respect to the biases.
+    pub bias: Vec<f32>,
+}
+
+impl Conv2d {
+    fn padding(&self) -> usize {
+        (self.kernel - 1) / 2
+    }
+
+    /// Output height and width for an input of `h` x `w`.
+    pub fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let p = self.padding();
+        (
+            (h + 2 * p - self.kernel) / self.stride + 1,
+            (w + 2 * p - self.kernel) / self.stride + 1,
+        )
+    }
+
+    /// `(inputs * k * k) x (oh * ow)` patches of `x` (zero outside the image).
+    fn im2col(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let (oh, ow) = self.output_size(h, w);
+        let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
+        let mut cols = vec![0.0; self.inputs * k * k * oh * ow];
+        for c in 0..self.inputs {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = (c * k + ky) * k + kx;
+                    for oy in 0..oh {
+                        let iy = (oy * s + ky) as isize - p;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        for ox in 0..ow {
+                            let ix = (ox * s + kx) as isize - p;
+                            if ix >= 0 && ix < w as isize {
+                                cols[row * oh * ow + oy * ow + ox] =
+                                    x[(c * h + iy as usize) * w + ix as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        cols
+    }
+
+    /// The convolution of the `inputs x h x w` image `x`: `outputs x oh x ow`.
+    pub fn forward(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let (oh, ow) = self.output_size(h, w);
+        let cols = self.im2col(x, h, w);
+        let mut y: Vec<f32> = self
+            .bias
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(*b, oh * ow))
+            .collect();
+        let ckk = self.inputs * self.kernel * self.kernel;
+        gemm(
+            &self.weight,
+            Layout::Normal,
+            &cols,
+            Layout::Normal,
+            self.outputs,
+            ckk,
+            oh * ow,
+            1.0,
+            1.0,
+            &mut y,
+        );
+        y
+    }
+
+    /// Gradients from `dy` (`outputs x oh x ow`): `dW = dy cols^T`, `db = sum dy`,
+    /// `dx = col2im(W^T dy)`.
+    pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32]) -> Conv2dGrad {
+        let (oh, ow) = self.output_size(h, w);
+        let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
+        let ckk = self.inputs * k * k;
+        let cols = self.im2col(x, h, w);
+        let mut weight = vec![0.0; self.outputs * ckk];
+        gemm(
+            dy,
+            Layout::Normal,
+            &cols,
+            Layout::Transposed,
+            self.outputs,
+            oh * ow,
+            ckk,
+            1.0,
+            0.0,
+            &mut weight,
+        );
+        let bias = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
+        let mut dcols = vec![0.0; ckk * oh * ow];
+        gemm(
+            &self.weight,
+            Layout::Transposed,
+            dy,
+            Layout::Normal,
+            ckk,
+            self.outputs,
+            oh * ow,
+            1.0,
+            0.0,
+            &mut dcols,
+        );
+        let mut input = vec![0.0; self.inputs * h * w];
+        for c in 0..self.inputs {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = (c * k + ky) * k + kx;
+                    for oy in 0..oh {
+                        let iy = (oy * s + ky) as isize - p;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        for ox in 0..ow {
+                            let ix = (ox * s + kx) as isize - p;
+                            if ix >= 0 && ix < w as isize {
+                                input[(c * h + iy as usize) * w + ix as usize] +=
+                                    dcols[row * oh * ow + oy * ow + ox];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Conv2dGrad {
+            input,
+            weight,
+            bias,
+        }
+    }
+}
+
+/// Global average pooling of a `channels x h x w` tensor: one mean per channel.
+pub fn global_average_pool(x: &[f32], channels: usize) -> Vec<f32> {
+    let hw = x.len() / channels.max(1);
+    x.chunks_exact(hw.max(1))
+        .map(|c| c.iter().sum::<f32>() / hw as f32)
+        .collect()
+}
+
+/// Gradient of [`global_average_pool`]: each channel's `dy / (h w)` spread over its pixels.
+pub fn global_average_pool_backward(dy: &[f32], hw: usize) -> Vec<f32> {
+    dy.iter()
+        .flat_map(|g| std::iter::repeat_n(g / hw as f32, hw))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(seed: u32, n: usize) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn conv(kernel: usize) -> Conv2d {
+        let (inputs, outputs) = (2, 3);
+        Conv2d {
+            inputs,
+            outputs,
+            kernel,
+            stride: 2,
+            weight: values(1, outputs * inputs * kernel * kernel),
+            bias: values(2, outputs),
+        }
+    }
+
+    /// The convolution by its definition, for checking im2col + GEMM.
+    fn direct(c: &Conv2d, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let (oh, ow) = c.output_size(h, w);
+        let p = c.padding() as isize;
+        let mut y = vec![0.0; c.outputs * oh * ow];
+        for o in 0..c.outputs {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = c.bias[o];
+                    for i in 0..c.inputs {
+                        for ky in 0..c.kernel {
+                            for kx in 0..c.kernel {
+                                let (iy, ix) =
+                                    ((oy * 2 + ky) as isize - p, (ox * 2 + kx) as isize - p);
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                    acc += c.weight
+                                        [((o * c.inputs + i) * c.kernel + ky) * c.kernel + kx]
+                                        * x[(i * h + iy as usize) * w + ix as usize];
+                                }
+                            }
+                        }
+                    }
+                    y[(o * oh + oy) * ow + ox] = acc;
+                }
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn forward_matches_the_definition_for_every_kernel_size() {
+        let (h, w) = (9, 8);
+        let x = values(3, 2 * h * w);
+        for k in [7, 5, 3] {
+            let c = conv(k);
+            let (got, want) = (c.forward(&x, h, w), direct(&c, &x, h, w));
+            assert_eq!(c.output_size(h, w), (5, 4));
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!((a - b).abs() < 1e-5, "k {k} [{i}]: {a} != {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        let (h, w) = (7, 6);
+        let x = values(4, 2 * h * w);
+        for k in [5, 3] {
+            let c = conv(k);
+            let (oh, ow) = c.output_size(h, w);
+            let dy = values(5, 3 * oh * ow);
+            let loss = |c: &Conv2d, x: &[f32]| -> f64 {
+                c.forward(x, h, w)
+                    .iter()
+                    .zip(&dy)
+                    .map(|(y, g)| f64::from(*y) * f64::from(*g))
+                    .sum()
+            };
+            let g = c.backward(&x, h, w, &dy);
+            let eps = 1e-2f32;
+            // The loss is linear in each input: central differences are exact up to f32 rounding.
+            for i in 0..x.len() {
+                let (mut p, mut m) = (x.clone(), x.clone());
+                p[i] += eps;
+                m[i] -= eps;
+                let fd = ((loss(&c, &p) - loss(&c, &m)) / (2.0 * f64::from(eps))) as f32;
+                assert!(
+                    (fd - g.input[i]).abs() < 2e-3,
+                    "k {k} dx[{i}]: finite difference {fd} vs analytic {}",
+                    g.input[i]
+                );
+            }
+            for i in 0..c.weight.len() {
+                let (mut p, mut m) = (c.clone(), c.clone());
+                p.weight[i] += eps;
+                m.weight[i] -= eps;
+                let fd = ((loss(&p, &x) - loss(&m, &x)) / (2.0 * f64::from(eps))) as f32;
+                assert!(
+                    (fd - g.weight[i]).abs() < 2e-3,
+                    "k {k} dW[{i}]: finite difference {fd} vs analytic {}",
+                    g.weight[i]
+                );
+            }
+            let sums: Vec<f32> = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
+            assert_eq!(g.bias, sums);
+        }
+    }
+
+    #[test]
+    fn pooling_and_its_backward() {
+        let x = vec![1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 40.0];
+        assert_eq!(global_average_pool(&x, 2), vec![2.5, 25.0]);
+        assert_eq!(
+            global_average_pool_backward(&[4.0, 8.0], 4),
+            vec![1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0]
+        );
+    }
+}

@@ -249,7 +249,7 @@ mod tests {
     fn backward_matches_finite_differences() {
         let (h, w) = (7, 6);
         let x = values(4, 2 * h * w);
-        for k in [5, 3] {
+        for k in [7, 5, 3] {
             let c = conv(k);
             let (oh, ow) = c.output_size(h, w);
             let dy = values(5, 3 * oh * ow);

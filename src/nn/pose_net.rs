@@ -1,0 +1,225 @@
+//! The pose network of the paper's code (DESIGN.md §3): seven stride-2 convolutions with
+//! kernels 7, 5, 3, 3, 3, 3, 3 and channels 16-32-64-128-256-256-256, ReLU, no batch norm,
+//! Xavier initialisation; a 1x1 convolution to 12 channels; global average pooling; x 0.01.
+//! The 12 outputs are two poses as `(tx, ty, tz, rx, ry, rz)`, `R = Rx Ry Rz` in radians
+//! ([`crate::geom::euler`]). The input is the reference image stacked with two others on the
+//! colour channels (9 channels), scaled to [-1, 1].
+
+use super::conv::{Conv2d, global_average_pool, global_average_pool_backward};
+use super::layers::{relu, relu_backward};
+
+/// Input channels: three RGB images.
+pub const INPUT_CHANNELS: usize = 9;
+/// Output values: two poses of six.
+pub const OUTPUTS: usize = 12;
+/// Scale of the outputs.
+pub const OUTPUT_SCALE: f32 = 0.01;
+const KERNELS: [usize; 7] = [7, 5, 3, 3, 3, 3, 3];
+const CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
+
+/// The network's layers: seven stride-2 convolutions, then the 1x1 head.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseNet {
+    /// The convolutions, in order; the last is the 1x1 head.
+    pub layers: Vec<Conv2d>,
+}
+
+/// What the backward pass needs of a forward pass: each layer's input and size.
+#[derive(Debug, Clone)]
+pub struct PoseNetCache {
+    inputs: Vec<(Vec<f32>, usize, usize)>,
+    pre_relu: Vec<Vec<f32>>,
+    head_hw: usize,
+}
+
+/// Gradients of a [`PoseNet`] pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseNetGrad {
+    /// Per layer, the weights' gradient.
+    pub weights: Vec<Vec<f32>>,
+    /// Per layer, the biases' gradient.
+    pub biases: Vec<Vec<f32>>,
+    /// The input's gradient.
+    pub input: Vec<f32>,
+}
+
+/// SplitMix64, for seeded initialisation.
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+impl PoseNet {
+    /// Xavier-uniform weights (PyTorch's fans for convolutions) from `seed`, zero biases.
+    pub fn new(seed: u64) -> Self {
+        let mut state = seed;
+        let mut uniform = move || (splitmix(&mut state) >> 40) as f32 / (1u64 << 24) as f32;
+        let mut inputs = INPUT_CHANNELS;
+        let mut layers = Vec::with_capacity(8);
+        let specs = KERNELS
+            .iter()
+            .zip(CHANNELS)
+            .map(|(&k, c)| (k, c, 2))
+            .chain([(1, OUTPUTS, 1)]);
+        for (kernel, outputs, stride) in specs {
+            let (fan_in, fan_out) = (inputs * kernel * kernel, outputs * kernel * kernel);
+            let limit = (6.0 / (fan_in + fan_out) as f32).sqrt();
+            let weight = (0..outputs * fan_in)
+                .map(|_| (2.0 * uniform() - 1.0) * limit)
+                .collect();
+            layers.push(Conv2d {
+                inputs,
+                outputs,
+                kernel,
+                stride,
+                weight,
+                bias: vec![0.0; outputs],
+            });
+            inputs = outputs;
+        }
+        Self { layers }
+    }
+
+    /// The 12 outputs for a `9 x h x w` input in [-1, 1], and the cache for [`PoseNet::backward`].
+    pub fn forward(&self, x: &[f32], h: usize, w: usize) -> ([f32; OUTPUTS], PoseNetCache) {
+        let mut cache = PoseNetCache {
+            inputs: Vec::new(),
+            pre_relu: Vec::new(),
+            head_hw: 0,
+        };
+        let (mut act, mut hh, mut ww) = (x.to_vec(), h, w);
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let y = layer.forward(&act, hh, ww);
+            let (oh, ow) = layer.output_size(hh, ww);
+            cache.inputs.push((std::mem::take(&mut act), hh, ww));
+            (hh, ww) = (oh, ow);
+            if i < last {
+                act = relu(&y);
+                cache.pre_relu.push(y);
+            } else {
+                act = y;
+            }
+        }
+        cache.head_hw = hh * ww;
+        let pooled = global_average_pool(&act, OUTPUTS);
+        let mut out = [0.0; OUTPUTS];
+        for (o, p) in out.iter_mut().zip(&pooled) {
+            *o = OUTPUT_SCALE * p;
+        }
+        (out, cache)
+    }
+
+    /// The gradients of every layer's parameters and of the input, from `d_out`.
+    pub fn backward(&self, cache: &PoseNetCache, d_out: &[f32; OUTPUTS]) -> PoseNetGrad {
+        let scaled: Vec<f32> = d_out.iter().map(|g| OUTPUT_SCALE * g).collect();
+        let mut grad = global_average_pool_backward(&scaled, cache.head_hw);
+        let n = self.layers.len();
+        let (mut weights, mut biases) = (vec![Vec::new(); n], vec![Vec::new(); n]);
+        for (i, layer) in self.layers.iter().enumerate().rev() {
+            if i < n - 1 {
+                grad = relu_backward(&cache.pre_relu[i], &grad);
+            }
+            let (x, h, w) = &cache.inputs[i];
+            let g = layer.backward(x, *h, *w, &grad);
+            weights[i] = g.weight;
+            biases[i] = g.bias;
+            grad = g.input;
+        }
+        PoseNetGrad {
+            weights,
+            biases,
+            input: grad,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn architecture_and_output_scale() {
+        let net = PoseNet::new(7);
+        let channels: Vec<usize> = net.layers.iter().map(|l| l.outputs).collect();
+        assert_eq!(channels, vec![16, 32, 64, 128, 256, 256, 256, 12]);
+        let kernels: Vec<usize> = net.layers.iter().map(|l| l.kernel).collect();
+        assert_eq!(kernels, vec![7, 5, 3, 3, 3, 3, 3, 1]);
+        let x: Vec<f32> = (0..9 * 32 * 24)
+            .map(|i| ((i * 31 % 17) as f32 / 8.5) - 1.0)
+            .collect();
+        let (out, _) = net.forward(&x, 24, 32);
+        assert!(
+            out.iter().all(|v| v.is_finite() && v.abs() < 0.1),
+            "{out:?}"
+        );
+        assert_eq!(PoseNet::new(7), net, "the same seed gives the same weights");
+    }
+
+    #[test]
+    fn backward_matches_finite_differences_end_to_end() {
+        let mut net = PoseNet::new(3);
+        // Non-zero biases so that ReLUs are active in deep layers of this tiny input.
+        for l in &mut net.layers {
+            l.bias
+                .iter_mut()
+                .enumerate()
+                .for_each(|(i, b)| *b = 0.05 * ((i % 5) as f32 - 1.0));
+        }
+        let (h, w) = (16, 16);
+        let x: Vec<f32> = (0..9 * h * w)
+            .map(|i| ((i * 37 % 23) as f32 / 11.5) - 1.0)
+            .collect();
+        let d_out: [f32; OUTPUTS] = std::array::from_fn(|i| (i as f32 - 5.5) * 0.3);
+        let (_, cache) = net.forward(&x, h, w);
+        let g = net.backward(&cache, &d_out);
+        let dx = &g.input;
+        let loss = |net: &PoseNet, x: &[f32]| -> f64 {
+            net.forward(x, h, w)
+                .0
+                .iter()
+                .zip(&d_out)
+                .map(|(y, g)| f64::from(*y) * f64::from(*g))
+                .sum()
+        };
+        let eps = 1e-3f32;
+        // In every layer, the weight with the largest gradient (so that the check is never 0 = 0).
+        for (layer, grads) in g.weights.iter().enumerate() {
+            let index = (0..grads.len())
+                .max_by(|&i, &j| grads[i].abs().total_cmp(&grads[j].abs()))
+                .unwrap_or(0);
+            let (mut p, mut m) = (net.clone(), net.clone());
+            p.layers[layer].weight[index] += eps;
+            m.layers[layer].weight[index] -= eps;
+            let fd = (loss(&p, &x) - loss(&m, &x)) / (2.0 * f64::from(eps));
+            let a = f64::from(grads[index]);
+            assert!(a.abs() > 1e-9, "layer {layer}: no gradient reaches it");
+            // f32 forward passes of a loss of ~1e-3, and ReLU kinks within eps: 5 % relative.
+            assert!(
+                (fd - a).abs() <= 1e-8 + 0.05 * a.abs(),
+                "layer {layer} weight {index}: finite difference {fd} vs analytic {a}"
+            );
+        }
+        // The input gradient along a fixed direction v. A single pixel's gradient is ~1e-6 here
+        // (the outputs are x 0.01), and its finite difference was off by 30 % (ReLU kinks within
+        // eps, f32 rounding); the directional derivative sums all pixels and is well resolved.
+        let v: Vec<f32> = (0..x.len())
+            .map(|i| ((i * 13 % 7) as f32 - 3.0) / 3.0)
+            .collect();
+        let along = |s: f32| -> Vec<f32> { x.iter().zip(&v).map(|(x, v)| x + s * v).collect() };
+        let fd = (loss(&net, &along(eps)) - loss(&net, &along(-eps))) / (2.0 * f64::from(eps));
+        let a: f64 = dx
+            .iter()
+            .zip(&v)
+            .map(|(g, v)| f64::from(*g) * f64::from(*v))
+            .sum();
+        assert!(a.abs() > 1e-9, "no gradient reaches the input");
+        assert!(
+            (fd - a).abs() <= 1e-8 + 0.05 * a.abs(),
+            "input along v: finite difference {fd} vs analytic {a}"
+        );
+    }
+}

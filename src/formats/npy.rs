@@ -88,13 +88,13 @@ pub fn parse_npy_2d(bytes: &[u8], path: &Path) -> Result<Array2, FormatError> {
         return Err(bad(&format!("expected a 2-D array, the shape is {dims:?}")));
     };
     let body = &bytes[start + header_len..];
-    let count = rows
+    let needed = rows
         .checked_mul(cols)
+        .and_then(|c| c.checked_mul(width))
         .ok_or_else(|| bad("shape overflows"))?;
-    if body.len() != count * width {
+    if body.len() != needed {
         return Err(bad(&format!(
-            "{rows}x{cols} array needs {} data bytes, the file has {}",
-            count * width,
+            "{rows}x{cols} array needs {needed} data bytes, the file has {}",
             body.len()
         )));
     }
@@ -151,6 +151,17 @@ mod tests {
         let bytes = encode_npy_2d(&a);
         assert_eq!(parse_npy_2d(&bytes, Path::new("x.npy"))?, a);
         Ok(())
+    }
+
+    #[test]
+    fn rejects_a_shape_that_overflows() {
+        let header =
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (4611686018427387904, 4), }";
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        let err = parse_npy_2d(&bytes, Path::new("big.npy")).map(|_| ());
+        assert!(matches!(err, Err(FormatError::Invalid { .. })), "{err:?}");
     }
 
     #[test]

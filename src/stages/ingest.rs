@@ -471,7 +471,9 @@ pub fn restore(record: &StageRecord, path: &Path) -> Result<IngestOutput, Pipeli
             .ok_or_else(|| bad(format!("no {topic}")))?;
         let raw = foxglove::messages::RawImage::decode(msg.data.as_slice())
             .map_err(|e| bad(format!("{topic}: {e}")))?;
-        if raw.encoding != "rgb8" || raw.data.len() != (raw.width * raw.height * 3) as usize {
+        if raw.encoding != "rgb8"
+            || raw.data.len() as u64 != u64::from(raw.width) * u64::from(raw.height) * 3
+        {
             return Err(bad(format!(
                 "{topic}: not a {}x{} rgb8 image",
                 raw.width, raw.height

@@ -101,7 +101,13 @@ pub fn select_reference_frame(
             ..ReferenceCandidate::default()
         })
         .collect();
-    for p in &pairs.pairs {
+    // Indices out of range (a damaged restored file) are ignored, never indexed.
+    let in_range = |k: u32| (k as usize) < n;
+    for p in pairs
+        .pairs
+        .iter()
+        .filter(|p| in_range(p.i) && in_range(p.j))
+    {
         let v = p.inliers();
         for k in [p.i, p.j] {
             let c = &mut candidates[k as usize];
@@ -114,7 +120,7 @@ pub fn select_reference_frame(
     let usable: Vec<_> = triplets
         .0
         .iter()
-        .filter(|t| t.correspondences.len() > min)
+        .filter(|t| t.correspondences.len() > min && [t.anchor, t.i, t.j].into_iter().all(in_range))
         .collect();
     let mut covers = vec![vec![false; n]; n];
     for t in &usable {

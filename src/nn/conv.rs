@@ -45,11 +45,11 @@ impl Conv2d {
         )
     }
 
-    /// `(inputs * k * k) x (oh * ow)` patches of `x` (zero outside the image).
-    fn im2col(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+    /// Calls `f(column index, image index)` for every pair of an im2col entry and the
+    /// pixel of the `inputs x h x w` image it holds (entries in the zero padding are skipped).
+    fn for_each_tap(&self, h: usize, w: usize, mut f: impl FnMut(usize, usize)) {
         let (oh, ow) = self.output_size(h, w);
         let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
-        let mut cols = vec![0.0; self.inputs * k * k * oh * ow];
         for c in 0..self.inputs {
             for ky in 0..k {
                 for kx in 0..k {
@@ -62,14 +62,23 @@ impl Conv2d {
                         for ox in 0..ow {
                             let ix = (ox * s + kx) as isize - p;
                             if ix >= 0 && ix < w as isize {
-                                cols[row * oh * ow + oy * ow + ox] =
-                                    x[(c * h + iy as usize) * w + ix as usize];
+                                f(
+                                    row * oh * ow + oy * ow + ox,
+                                    (c * h + iy as usize) * w + ix as usize,
+                                );
                             }
                         }
                     }
                 }
             }
         }
+    }
+
+    /// `(inputs * k * k) x (oh * ow)` patches of `x` (zero outside the image).
+    fn im2col(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let (oh, ow) = self.output_size(h, w);
+        let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * oh * ow];
+        self.for_each_tap(h, w, |col, pixel| cols[col] = x[pixel]);
         cols
     }
 
@@ -102,8 +111,7 @@ impl Conv2d {
     /// `dx = col2im(W^T dy)`.
     pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32]) -> Conv2dGrad {
         let (oh, ow) = self.output_size(h, w);
-        let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
-        let ckk = self.inputs * k * k;
+        let ckk = self.inputs * self.kernel * self.kernel;
         let cols = self.im2col(x, h, w);
         let mut weight = vec![0.0; self.outputs * ckk];
         gemm(
@@ -132,27 +140,9 @@ impl Conv2d {
             0.0,
             &mut dcols,
         );
+        // col2im: each column entry adds back into the pixel it was read from.
         let mut input = vec![0.0; self.inputs * h * w];
-        for c in 0..self.inputs {
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row = (c * k + ky) * k + kx;
-                    for oy in 0..oh {
-                        let iy = (oy * s + ky) as isize - p;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for ox in 0..ow {
-                            let ix = (ox * s + kx) as isize - p;
-                            if ix >= 0 && ix < w as isize {
-                                input[(c * h + iy as usize) * w + ix as usize] +=
-                                    dcols[row * oh * ow + oy * ow + ox];
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        self.for_each_tap(h, w, |col, pixel| input[pixel] += dcols[col]);
         Conv2dGrad {
             input,
             weight,
@@ -179,16 +169,7 @@ pub fn global_average_pool_backward(dy: &[f32], hw: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::nn::test_values as values;
 
     fn conv(kernel: usize) -> Conv2d {
         let (inputs, outputs) = (2, 3);

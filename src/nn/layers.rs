@@ -198,17 +198,7 @@ pub fn positional_encoding_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Deterministic values in [-1, 1).
-    fn values(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::nn::test_values as values;
 
     /// Checks `analytic` = d(sum c_i f(x)_i)/dx by central differences in f64 around f32 `x`.
     fn check(name: &str, x: &[f32], f: &dyn Fn(&[f32]) -> Vec<f32>, analytic: &[f32], c: &[f32]) {

@@ -15,3 +15,15 @@ pub mod conv;
 pub mod gemm;
 pub mod layers;
 pub mod pose_net;
+
+/// Deterministic values in [-1, 1) for the tests of this module's kernels.
+#[cfg(test)]
+pub(crate) fn test_values(seed: u32, n: usize) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+        })
+        .collect()
+}

@@ -6,7 +6,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{Synthetic, pipeline, run, temp_dir};
+use common::{Synthetic, pipeline, run, run_ok, temp_dir};
 
 struct Case {
     name: &'static str,
@@ -39,16 +39,11 @@ fn bad_inputs_fail_cleanly() {
     // An earlier, good run whose files must stay untouched.
     let good = pipeline(&dir, &good_scene, "");
     let earlier = runs.join("earlier");
-    let out = run(&[
+    run_ok(&[
         good.to_str().unwrap(),
         "--run-dir",
         earlier.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let before = snapshot(&runs);
 
     let scene_with = |name: &str, file: &str, bytes: &[u8]| -> PathBuf {

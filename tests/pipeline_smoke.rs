@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use common::{run, temp_dir};
+use common::{run, run_ok, temp_dir};
 use prost::Message as _;
 use sanerf::channels::proto::ImageManifest;
 use sanerf::channels::read_stage_file;
@@ -106,16 +106,11 @@ fn smoke_pipeline_matches_golden() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = temp_dir("smoke");
     let run_dir = dir.join("run");
-    let out = run(&[
+    run_ok(&[
         root.join("pipelines/smoke.toml").to_str().unwrap(),
         "--run-dir",
         run_dir.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let bytes = std::fs::read(run_dir.join("00_ingest.mcap")).unwrap();
     assert_eq!(&bytes[..8], mcap::MAGIC);
     let got = summary(&run_dir);

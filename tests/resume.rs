@@ -8,7 +8,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{Synthetic, pipeline, run, sanerf_run, temp_dir};
+use common::{Synthetic, pipeline, run, run_ok, sanerf_run, temp_dir};
 use sanerf::channels::{OwnedMessage, STAGE_SECS_TOPIC, read_stage, read_stage_file, scan};
 use sanerf::stages::Stage;
 
@@ -159,16 +159,11 @@ fn truncation_returns_the_whole_stage_or_none() {
     Synthetic::new(12, 64, 48).write_poses_json(&scene);
     let pipe = pipeline(&dir, &scene, "");
     let run_dir = dir.join("run");
-    let out = run(&[
+    run_ok(&[
         pipe.to_str().unwrap(),
         "--run-dir",
         run_dir.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let bytes = std::fs::read(run_dir.join("00_ingest.mcap")).unwrap();
     let whole = read_stage(&bytes, Path::new("whole"), Stage::Ingest, None).unwrap();
 
@@ -221,7 +216,7 @@ fn changed_config_recomputes_the_stage() {
             .status
             .success()
     );
-    let out = run(&[
+    run_ok(&[
         pipe.to_str().unwrap(),
         "--run-dir",
         rd,
@@ -229,11 +224,6 @@ fn changed_config_recomputes_the_stage() {
         "--set",
         "ingest.width=16",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let record = read_stage_file(&run_dir.join("00_ingest.mcap"), Stage::Ingest, None).unwrap();
     let raw = record.on("/ingest/cam00/image").next().unwrap();
     let img: foxglove::messages::RawImage = prost::Message::decode(raw.data.as_slice()).unwrap();
@@ -260,12 +250,7 @@ fn only_and_from_reuse_earlier_stages() {
     );
     let first = stage_payloads(&run_dir, Stage::Ingest);
     // --only ingest recomputes ingest, with the same payloads.
-    let out = run(&[pipe.to_str().unwrap(), "--run-dir", rd, "--only", "ingest"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_ok(&[pipe.to_str().unwrap(), "--run-dir", rd, "--only", "ingest"]);
     assert_eq!(stage_payloads(&run_dir, Stage::Ingest), first);
     // --from sift_triplets restores ingest untouched and computes sift_triplets.
     let before = std::fs::read(&file).unwrap();

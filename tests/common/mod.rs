@@ -248,6 +248,17 @@ pub fn run(args: &[&str]) -> Output {
     sanerf_run().args(args).output().unwrap()
 }
 
+/// Runs `sanerf-run` with `args` and fails the test, with its stderr, unless it succeeds.
+pub fn run_ok(args: &[&str]) -> Output {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// Writes a pipeline file for `scene` into `dir` and returns its path.
 pub fn pipeline(dir: &Path, scene: &Path, extra: &str) -> PathBuf {
     let path = dir.join("pipeline.toml");

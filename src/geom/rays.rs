@@ -55,6 +55,63 @@ pub fn stratified(near: f32, far: f32, n: usize, u: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// Gradients of [`ndc_ray`] with respect to the input ray's origin and direction, from the
+/// gradients `d_origin`, `d_direction` of the NDC ray. (The shifted origin lies on `z = near`,
+/// so the NDC direction's z, `2`, is a constant.)
+pub fn ndc_ray_backward(
+    ray: Ray,
+    fx: f32,
+    fy: f32,
+    width: f32,
+    height: f32,
+    near: f32,
+    d_origin: Vec3,
+    d_direction: Vec3,
+) -> (Vec3, Vec3) {
+    let (o, d) = (ray.origin, ray.direction);
+    let s = (near - o.z) / d.z;
+    let (ax, ay) = (2.0 * fx / width, 2.0 * fy / height);
+    // The shifted origin p = o + s d, with p.z = near.
+    let g_px = ax / near * (d_origin.x - d_direction.x);
+    let g_py = ay / near * (d_origin.y - d_direction.y);
+    let along = g_px * d.x + g_py * d.y;
+    let g_o = Vec3::new(g_px, g_py, -along / d.z);
+    let g_d = Vec3::new(
+        ax * d_direction.x / d.z + g_px * s,
+        ay * d_direction.y / d.z + g_py * s,
+        -(ax * d_direction.x * d.x + ay * d_direction.y * d.y) / (d.z * d.z) - s / d.z * along,
+    );
+    (g_o, g_d)
+}
+
+/// Hierarchical (importance) sampling, nerf-pytorch's `sample_pdf`: `u.len()` distances drawn
+/// from the piecewise-constant density that `weights` put on the bins between consecutive
+/// `bin_edges` (`weights.len() + 1` edges). `u` in [0, 1) (evenly spaced values give the
+/// deterministic variant). No gradient flows through the samples. The result is sorted when
+/// `u` is.
+pub fn sample_pdf(bin_edges: &[f32], weights: &[f32], u: &[f32]) -> Vec<f32> {
+    let n = weights.len();
+    debug_assert_eq!(bin_edges.len(), n + 1, "one more edge than weights");
+    let w: Vec<f32> = weights.iter().map(|w| w.max(0.0) + 1e-5).collect();
+    let total: f32 = w.iter().sum();
+    let mut cdf = Vec::with_capacity(n + 1);
+    cdf.push(0.0f32);
+    let mut acc = 0.0;
+    for wi in &w {
+        acc += wi / total;
+        cdf.push(acc.min(1.0));
+    }
+    u.iter()
+        .map(|&ui| {
+            // The bin b with cdf[b] <= u < cdf[b + 1].
+            let b = cdf.partition_point(|c| *c <= ui).clamp(1, n) - 1;
+            let span = cdf[b + 1] - cdf[b];
+            let f = if span < 1e-5 { 0.0 } else { (ui - cdf[b]) / span };
+            bin_edges[b] + f.clamp(0.0, 1.0) * (bin_edges[b + 1] - bin_edges[b])
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,5 +164,51 @@ mod tests {
     fn stratified_samples_stay_in_their_bins() {
         let t = stratified(2.0, 6.0, 4, &[0.0, 0.5, 0.99, 0.25]);
         assert_eq!(t, vec![2.0, 3.5, 4.99, 5.25]);
+    }
+
+    #[test]
+    fn ndc_backward_matches_finite_differences() {
+        let (fx, fy, w, h, near) = (60.0f32, 55.0, 64.0, 48.0, 1.0);
+        let ray = Ray {
+            origin: Vec3::new(0.1, -0.2, 0.05),
+            direction: Vec3::new(0.2, 0.1, 1.1),
+        };
+        let (w_o, w_d) = (Vec3::new(0.3, -0.6, 0.2), Vec3::new(-0.4, 0.7, 0.5));
+        let loss = |r: Ray| {
+            let n = ndc_ray(r, fx, fy, w, h, near);
+            w_o.dot(n.origin) + w_d.dot(n.direction)
+        };
+        let (g_o, g_d) = ndc_ray_backward(ray, fx, fy, w, h, near, w_o, w_d);
+        let eps = 1e-3;
+        for k in 0..6 {
+            let bump = |sign: f32| {
+                let mut r = ray;
+                if k < 3 {
+                    r.origin[k] += sign * eps;
+                } else {
+                    r.direction[k - 3] += sign * eps;
+                }
+                loss(r)
+            };
+            let fd = (bump(1.0) - bump(-1.0)) / (2.0 * eps);
+            let an = if k < 3 { g_o[k] } else { g_d[k - 3] };
+            assert!(
+                (fd - an).abs() < 1e-2 * (1.0 + fd.abs()),
+                "component {k}: analytic {an} vs finite difference {fd}"
+            );
+        }
+    }
+
+    #[test]
+    fn importance_samples_follow_the_weights() {
+        let edges = [0.0, 1.0, 2.0, 3.0, 4.0];
+        let weights = [0.0, 1.0, 0.0, 0.0];
+        let u: Vec<f32> = (0..10).map(|i| (i as f32 + 0.5) / 10.0).collect();
+        let t = sample_pdf(&edges, &weights, &u);
+        assert!(t.iter().all(|v| (1.0..=2.0).contains(v)), "{t:?}");
+        assert!(t.windows(2).all(|p| p[0] <= p[1]), "sorted: {t:?}");
+        // Uniform weights give uniform samples.
+        let t = sample_pdf(&edges, &[1.0; 4], &[0.125, 0.625]);
+        assert!((t[0] - 0.5).abs() < 1e-4 && (t[1] - 2.5).abs() < 1e-4, "{t:?}");
     }
 }

@@ -4,7 +4,7 @@
 use super::gemm::{Layout, gemm};
 
 /// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Conv2d {
     /// Input channels.
     pub inputs: usize,

@@ -7,7 +7,7 @@
 use super::gemm::{Layout, gemm};
 
 /// A dense layer `y = x W + b`, `W` stored `inputs x outputs` row-major.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Dense {
     /// Input features.
     pub inputs: usize,

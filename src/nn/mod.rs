@@ -12,7 +12,9 @@
 
 pub mod adam;
 pub mod conv;
+pub mod field;
 pub mod gemm;
+pub mod hash_grid;
 pub mod layers;
 pub mod pose_net;
 

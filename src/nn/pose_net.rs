@@ -18,7 +18,7 @@ const KERNELS: [usize; 7] = [7, 5, 3, 3, 3, 3, 3];
 const CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
 
 /// The network's layers: seven stride-2 convolutions, then the 1x1 head.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PoseNet {
     /// The convolutions, in order; the last is the 1x1 head.
     pub layers: Vec<Conv2d>,

@@ -17,5 +17,7 @@ pub mod geom;
 pub mod metrics;
 pub mod nn;
 pub mod render;
+pub mod rng;
 pub mod runner;
 pub mod stages;
+pub mod train;

@@ -4,4 +4,5 @@
 //! and the expected 3D point of a keypoint ray (DESIGN.md §3). SIMD kernels, when they
 //! come, are checked against it.
 
+pub mod batch;
 pub mod volume;

@@ -1,0 +1,310 @@
+//! The multiresolution hash encoding of instant-ngp (Müller et al. 2022) with DESIGN.md §3's
+//! constants: `levels` grids from `base_resolution` to `max_resolution` (geometric), two
+//! features per entry, `2^log2_table` entries per level, dense indexing while a level's grid
+//! fits its table and the hash `(x · 1) ⊕ (y · 2654435761) ⊕ (z · 805459861) mod T` above it,
+//! and trilinear interpolation of the 8 corners.
+//!
+//! Inputs are points in the unit cube (clamped). The backward pass gives the gradient with
+//! respect to the points (the pose gradient flows through it) and scatters the gradient into
+//! the tables one level per task, each level's samples in order, so it is bit-identical for
+//! any thread count.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Features per table entry.
+pub const FEATURES: usize = 2;
+const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
+
+/// Shape of a hash encoding.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HashGridConfig {
+    /// Number of levels (16).
+    pub levels: usize,
+    /// Entries per level, as a power of two (19).
+    pub log2_table: u32,
+    /// Resolution of the coarsest level (16).
+    pub base_resolution: u32,
+    /// Resolution of the finest level (2048).
+    pub max_resolution: u32,
+}
+
+impl Default for HashGridConfig {
+    fn default() -> Self {
+        Self {
+            levels: 16,
+            log2_table: 19,
+            base_resolution: 16,
+            max_resolution: 2048,
+        }
+    }
+}
+
+/// A hash encoding and its tables.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct HashGrid {
+    /// Its shape.
+    pub config: HashGridConfig,
+    /// Grid resolution of each level.
+    pub resolutions: Vec<u32>,
+    /// `levels * 2^log2_table * FEATURES` values, level-major.
+    pub table: Vec<f32>,
+}
+
+/// One level's 8 corners of a point: table indices, weights and the weights' gradients.
+struct Corners {
+    index: [usize; 8],
+    weight: [f32; 8],
+    d_weight: [Vec3; 8],
+}
+
+impl HashGrid {
+    /// A grid whose entries are uniform in `[-1e-4, 1e-4)` (instant-ngp), drawn from `uniform`.
+    pub fn new(config: HashGridConfig, uniform: &mut impl FnMut() -> f32) -> Self {
+        let levels = config.levels.max(1);
+        let growth = if levels > 1 {
+            ((f64::from(config.max_resolution).ln() - f64::from(config.base_resolution).ln())
+                / (levels - 1) as f64)
+                .exp()
+        } else {
+            1.0
+        };
+        let resolutions = (0..levels)
+            .map(|l| (f64::from(config.base_resolution) * growth.powi(l as i32)).round() as u32)
+            .collect();
+        let len = levels * (1usize << config.log2_table) * FEATURES;
+        let table = (0..len).map(|_| (uniform() * 2.0 - 1.0) * 1e-4).collect();
+        Self {
+            config,
+            resolutions,
+            table,
+        }
+    }
+
+    /// Output width: `levels * FEATURES`.
+    pub fn width(&self) -> usize {
+        self.resolutions.len() * FEATURES
+    }
+
+    fn table_len(&self) -> usize {
+        1usize << self.config.log2_table
+    }
+
+    fn corners(&self, level: usize, p: Vec3) -> Corners {
+        let res = self.resolutions[level];
+        let size = self.table_len();
+        let scaled = p.clamp(Vec3::ZERO, Vec3::ONE) * res as f32;
+        let cell = scaled.floor().min(Vec3::splat(res as f32 - 1.0)).max(Vec3::ZERO);
+        let f = scaled - cell;
+        let c = [cell.x as u32, cell.y as u32, cell.z as u32];
+        let side = u64::from(res) + 1;
+        let dense = side * side * side <= size as u64;
+        let mut out = Corners {
+            index: [0; 8],
+            weight: [0.0; 8],
+            d_weight: [Vec3::ZERO; 8],
+        };
+        for k in 0..8 {
+            let bit = [k & 1, (k >> 1) & 1, (k >> 2) & 1];
+            let v = [c[0] + bit[0] as u32, c[1] + bit[1] as u32, c[2] + bit[2] as u32];
+            let idx = if dense {
+                (u64::from(v[0]) + side * (u64::from(v[1]) + side * u64::from(v[2]))) as usize
+            } else {
+                let h = v[0].wrapping_mul(PRIMES[0])
+                    ^ v[1].wrapping_mul(PRIMES[1])
+                    ^ v[2].wrapping_mul(PRIMES[2]);
+                h as usize & (size - 1)
+            };
+            let w = |axis: usize, fa: f32| if bit[axis] == 1 { fa } else { 1.0 - fa };
+            let dw = |axis: usize| if bit[axis] == 1 { 1.0 } else { -1.0 };
+            let (wx, wy, wz) = (w(0, f.x), w(1, f.y), w(2, f.z));
+            out.index[k] = (level * size + idx) * FEATURES;
+            out.weight[k] = wx * wy * wz;
+            out.d_weight[k] = Vec3::new(dw(0) * wy * wz, wx * dw(1) * wz, wx * wy * dw(2))
+                * res as f32;
+        }
+        out
+    }
+
+    /// Encodes `points` (unit cube) to `points.len() * width()` features, point-major.
+    pub fn forward(&self, points: &[Vec3]) -> Vec<f32> {
+        let width = self.width();
+        let mut out = vec![0.0; points.len() * width];
+        for (p, row) in points.iter().zip(out.chunks_exact_mut(width)) {
+            for level in 0..self.resolutions.len() {
+                let c = self.corners(level, *p);
+                let (mut a, mut b) = (0.0f32, 0.0f32);
+                for k in 0..8 {
+                    a += c.weight[k] * self.table[c.index[k]];
+                    b += c.weight[k] * self.table[c.index[k] + 1];
+                }
+                row[level * FEATURES] = a;
+                row[level * FEATURES + 1] = b;
+            }
+        }
+        out
+    }
+
+    /// The gradient with respect to the points from `d_enc` (`points.len() * width()`).
+    /// Points outside the unit cube get zero along the clamped axes.
+    pub fn backward_points(&self, points: &[Vec3], d_enc: &[f32]) -> Vec<Vec3> {
+        let width = self.width();
+        points
+            .iter()
+            .zip(d_enc.chunks_exact(width))
+            .map(|(p, g)| {
+                let mut d = Vec3::ZERO;
+                for level in 0..self.resolutions.len() {
+                    let c = self.corners(level, *p);
+                    let (ga, gb) = (g[level * FEATURES], g[level * FEATURES + 1]);
+                    for k in 0..8 {
+                        let v = ga * self.table[c.index[k]] + gb * self.table[c.index[k] + 1];
+                        d += v * c.d_weight[k];
+                    }
+                }
+                let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
+                d * Vec3::new(inside(p.x), inside(p.y), inside(p.z))
+            })
+            .collect()
+    }
+
+    /// Adds the tables' gradient from every `(points, d_enc)` batch to `grad` (the table's
+    /// length). One rayon task per level; within a level, batches and points in order.
+    pub fn accumulate_table_grad(&self, batches: &[(&[Vec3], &[f32])], grad: &mut [f32]) {
+        let width = self.width();
+        let per_level = self.table_len() * FEATURES;
+        grad.par_chunks_mut(per_level)
+            .enumerate()
+            .for_each(|(level, g)| {
+                let base = level * per_level;
+                for (points, d_enc) in batches {
+                    for (p, d) in points.iter().zip(d_enc.chunks_exact(width)) {
+                        let c = self.corners(level, *p);
+                        let (ga, gb) = (d[level * FEATURES], d[level * FEATURES + 1]);
+                        for k in 0..8 {
+                            let i = c.index[k] - base;
+                            g[i] += c.weight[k] * ga;
+                            g[i + 1] += c.weight[k] * gb;
+                        }
+                    }
+                }
+            });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::test_values;
+
+    fn grid(log2_table: u32) -> HashGrid {
+        let mut vals = test_values(7, 1 << 22).into_iter();
+        let mut g = HashGrid::new(
+            HashGridConfig {
+                levels: 4,
+                log2_table,
+                base_resolution: 4,
+                max_resolution: 64,
+            },
+            &mut || 0.5,
+        );
+        // Entries of order 1, so that differences are well above rounding.
+        g.table.iter_mut().for_each(|v| *v = vals.next().unwrap_or(0.0));
+        g
+    }
+
+    fn points(n: usize) -> Vec<Vec3> {
+        let v = test_values(3, 3 * n);
+        v.chunks_exact(3)
+            .map(|c| Vec3::new(c[0], c[1], c[2]) * 0.45 + 0.5)
+            .collect()
+    }
+
+    #[test]
+    fn levels_grow_geometrically_and_switch_to_hashing() {
+        let g = grid(10);
+        assert_eq!(g.resolutions, vec![4, 10, 25, 64]);
+        // Level 0 (5^3 = 125 <= 1024 vertices) is dense: distinct vertices, distinct entries.
+        let c = g.corners(0, Vec3::splat(0.3));
+        let mut idx = c.index.to_vec();
+        idx.sort_unstable();
+        idx.dedup();
+        assert_eq!(idx.len(), 8);
+        // Trilinear weights sum to one.
+        for level in 0..4 {
+            let c = g.corners(level, Vec3::new(0.31, 0.77, 0.05));
+            assert!((c.weight.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn encoding_is_exact_at_grid_vertices() {
+        let g = grid(10);
+        // At a vertex of level 0 the encoding is that vertex's entry.
+        let p = Vec3::new(1.0, 2.0, 3.0) / 4.0;
+        let e = g.forward(&[p]);
+        let c = g.corners(0, p);
+        let k = (0..8).max_by(|a, b| c.weight[*a].total_cmp(&c.weight[*b])).unwrap_or(0);
+        assert!((c.weight[k] - 1.0).abs() < 1e-6);
+        assert_eq!(e[0], g.table[c.index[k]]);
+    }
+
+    #[test]
+    fn point_gradient_matches_finite_differences() {
+        let g = grid(12);
+        let pts = points(20);
+        let d_enc = test_values(11, pts.len() * g.width());
+        let loss = |p: &[Vec3]| -> f64 {
+            g.forward(p)
+                .iter()
+                .zip(&d_enc)
+                .map(|(a, b)| f64::from(*a) * f64::from(*b))
+                .sum()
+        };
+        let an = g.backward_points(&pts, &d_enc);
+        let eps = 1e-4;
+        for (i, p) in pts.iter().enumerate() {
+            for axis in 0..3 {
+                let (mut plus, mut minus) = (pts.clone(), pts.clone());
+                plus[i][axis] += eps;
+                minus[i][axis] -= eps;
+                let fd = (loss(&plus) - loss(&minus)) / (2.0 * f64::from(eps));
+                let a = f64::from(an[i][axis]);
+                assert!(
+                    (fd - a).abs() < 2e-2 * (1.0 + a.abs()),
+                    "point {i} {p} axis {axis}: analytic {a} vs finite difference {fd}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn table_gradient_matches_finite_differences_and_is_deterministic() {
+        let mut g = grid(8);
+        let pts = points(50);
+        let d_enc = test_values(5, pts.len() * g.width());
+        let mut grad = vec![0.0; g.table.len()];
+        g.accumulate_table_grad(&[(&pts, &d_enc)], &mut grad);
+        // The loss is linear in the table: dL/dtable_i is L(e_i) exactly.
+        for i in (0..g.table.len()).step_by(37) {
+            let keep = g.table[i];
+            let base: f64 = g.forward(&pts).iter().zip(&d_enc).map(|(a, b)| f64::from(a * b)).sum();
+            g.table[i] = keep + 0.5;
+            let bumped: f64 = g.forward(&pts).iter().zip(&d_enc).map(|(a, b)| f64::from(a * b)).sum();
+            g.table[i] = keep;
+            let fd = (bumped - base) / 0.5;
+            assert!(
+                (fd - f64::from(grad[i])).abs() < 1e-3,
+                "entry {i}: analytic {} vs finite difference {fd}",
+                grad[i]
+            );
+        }
+        // The same in one task and in many: bit-identical.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let mut one = vec![0.0; g.table.len()];
+        pool.install(|| g.accumulate_table_grad(&[(&pts, &d_enc)], &mut one));
+        assert_eq!(one, grad);
+    }
+}

@@ -1,0 +1,504 @@
+//! Rendering a batch of rays through fields, coarse then fine (nerf-pytorch's
+//! `render_rays`, without view directions), and its backward pass to the fields' parameters
+//! and to every ray's origin and direction.
+//!
+//! - Coarse: `coarse` stratified samples in `[near, far]`, jittered when `perturb`.
+//! - Fine: `fine` more samples drawn from the coarse weights ([`sample_pdf`], no gradient),
+//!   merged with the coarse ones and sorted, rendered through the fine field.
+//! - `delta_i = t_{i+1} - t_i`, the last `1e10` (a far wall); the direction's length is not
+//!   folded into `delta` (a choice: in NDC the density absorbs it).
+//!
+//! Rays go in fixed chunks of [`CHUNK_RAYS`], in parallel; gradients are summed chunk by chunk
+//! in order, and the jitter is a hash of `(seed, ray, sample)`, so results are bit-identical
+//! for any thread count.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use super::volume::{
+    RayOutput, RayOutputGrad, composite, composite_backward, expected_point,
+    expected_point_backward,
+};
+use crate::geom::rays::{Ray, sample_pdf, stratified};
+use crate::nn::field::{BatchGrad, Field};
+use crate::rng::hash_unit;
+
+/// Rays per parallel chunk.
+pub const CHUNK_RAYS: usize = 64;
+const FAR_DELTA: f32 = 1e10;
+
+/// How rays are sampled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sampling {
+    /// Coarse samples per ray.
+    pub coarse: usize,
+    /// Fine samples per ray (0: coarse only).
+    pub fine: usize,
+    /// Near bound of `t`.
+    pub near: f32,
+    /// Far bound of `t`.
+    pub far: f32,
+    /// Jitter the samples (training) or not (evaluation).
+    pub perturb: bool,
+}
+
+/// The coarse and fine fields; the same field may serve both.
+#[derive(Debug, Clone, Copy)]
+pub struct Fields<'a> {
+    /// Renders the coarse samples.
+    pub coarse: &'a Field,
+    /// Renders the fine samples.
+    pub fine: &'a Field,
+    /// Whether `fine` is `coarse` (their gradients are then summed).
+    pub shared: bool,
+}
+
+/// One pass of one ray: its samples, the field's values and the composite.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pass {
+    /// Sample distances.
+    pub t: Vec<f32>,
+    /// Interval lengths.
+    pub delta: Vec<f32>,
+    /// Densities.
+    pub sigma: Vec<f32>,
+    /// Colours.
+    pub rgb: Vec<Vec3>,
+    /// The composite.
+    pub out: RayOutput,
+    /// The expected point `o + d * depth / opacity`, `None` when masked.
+    pub point: Option<Vec3>,
+}
+
+/// A ray's coarse and (optional) fine pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RayRender {
+    /// Coarse pass.
+    pub coarse: Pass,
+    /// Fine pass.
+    pub fine: Option<Pass>,
+}
+
+impl RayRender {
+    /// The fine pass if any, else the coarse one.
+    pub fn last(&self) -> &Pass {
+        self.fine.as_ref().unwrap_or(&self.coarse)
+    }
+}
+
+/// The loss's gradient with respect to one pass of a ray.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PassGrad {
+    /// Colour, depth and opacity.
+    pub out: RayOutputGrad,
+    /// The expected point.
+    pub point: Vec3,
+}
+
+/// The loss's gradient with respect to a ray's passes.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RayGrad {
+    /// Coarse pass.
+    pub coarse: PassGrad,
+    /// Fine pass.
+    pub fine: PassGrad,
+}
+
+/// Gradients of a batch.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RenderGrad {
+    /// The coarse field's tensors (with the fine field's added when shared).
+    pub coarse: Vec<Vec<f32>>,
+    /// The fine field's tensors (empty when shared or without fine samples).
+    pub fine: Vec<Vec<f32>>,
+    /// Per ray, with respect to the origin.
+    pub d_origin: Vec<Vec3>,
+    /// Per ray, with respect to the direction.
+    pub d_direction: Vec<Vec3>,
+}
+
+fn deltas(t: &[f32]) -> Vec<f32> {
+    let mut d: Vec<f32> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    d.push(FAR_DELTA);
+    d
+}
+
+fn points(rays: &[Ray], ts: &[Vec<f32>]) -> Vec<Vec3> {
+    rays.iter()
+        .zip(ts)
+        .flat_map(|(r, t)| t.iter().map(move |ti| r.origin + *ti * r.direction))
+        .collect()
+}
+
+fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
+    let out = field.forward(&points(rays, &ts));
+    let mut k = 0;
+    rays.iter()
+        .zip(ts)
+        .map(|(r, t)| {
+            let n = t.len();
+            let (sigma, rgb) = (out.sigma[k..k + n].to_vec(), out.rgb[k..k + n].to_vec());
+            k += n;
+            let delta = deltas(&t);
+            let o = composite(&sigma, &rgb, &t, &delta);
+            Pass {
+                point: expected_point(r.origin, r.direction, &o),
+                t,
+                delta,
+                sigma,
+                rgb,
+                out: o,
+            }
+        })
+        .collect()
+}
+
+fn render_chunk(fields: Fields<'_>, rays: &[Ray], first: usize, s: Sampling, seed: u64) -> Vec<RayRender> {
+    let jitter = |ray: usize, k: usize, salt: u64| {
+        if s.perturb {
+            hash_unit(seed ^ salt, (first + ray) as u64, k as u64)
+        } else {
+            0.5
+        }
+    };
+    let coarse_t: Vec<Vec<f32>> = (0..rays.len())
+        .map(|r| {
+            let u: Vec<f32> = (0..s.coarse).map(|k| jitter(r, k, 0)).collect();
+            stratified(s.near, s.far, s.coarse, &u)
+        })
+        .collect();
+    let coarse = shade(fields.coarse, rays, coarse_t);
+    if s.fine == 0 {
+        return coarse.into_iter().map(|c| RayRender { coarse: c, fine: None }).collect();
+    }
+    let fine_t: Vec<Vec<f32>> = coarse
+        .iter()
+        .enumerate()
+        .map(|(r, c)| {
+            let n = c.t.len();
+            // Bins between consecutive coarse samples; the end samples' weights are dropped,
+            // as nerf-pytorch does.
+            let edges: Vec<f32> = c.t.windows(2).map(|w| 0.5 * (w[0] + w[1])).collect();
+            let w = &c.out.weights[1..n - 1];
+            let u: Vec<f32> = (0..s.fine)
+                .map(|k| {
+                    if s.perturb {
+                        jitter(r, k, 0x5eed)
+                    } else {
+                        (k as f32 + 0.5) / s.fine as f32
+                    }
+                })
+                .collect();
+            let mut u = u;
+            u.sort_by(f32::total_cmp);
+            let mut t = sample_pdf(&edges, w, &u);
+            t.extend_from_slice(&c.t);
+            t.sort_by(f32::total_cmp);
+            t
+        })
+        .collect();
+    let fine = shade(fields.fine, rays, fine_t);
+    coarse
+        .into_iter()
+        .zip(fine)
+        .map(|(c, f)| RayRender {
+            coarse: c,
+            fine: Some(f),
+        })
+        .collect()
+}
+
+/// Renders `rays` (coarse, then fine when `s.fine > 0`).
+///
+/// # Panics
+/// When `s.coarse < 3` with fine samples (the importance bins need them).
+pub fn render(fields: Fields<'_>, rays: &[Ray], s: Sampling, seed: u64) -> Vec<RayRender> {
+    assert!(s.fine == 0 || s.coarse >= 3, "fine sampling needs 3 coarse samples");
+    rays.par_chunks(CHUNK_RAYS)
+        .enumerate()
+        .flat_map_iter(|(c, chunk)| render_chunk(fields, chunk, c * CHUNK_RAYS, s, seed))
+        .collect()
+}
+
+/// Per-sample gradients of one pass and its ray's origin/direction gradient from the point.
+fn pass_backward(ray: &Ray, p: &Pass, g: &PassGrad) -> (Vec<f32>, Vec<Vec3>, Vec3, Vec3) {
+    let (d_o, d_d, d_w) = expected_point_backward(ray.direction, &p.out, &p.t, g.point);
+    let (d_sigma, d_rgb) = composite_backward(&p.out, &p.rgb, &p.t, &p.delta, g.out, Some(&d_w));
+    (d_sigma, d_rgb, d_o, d_d)
+}
+
+struct ChunkGrad {
+    coarse: (Vec<Vec3>, BatchGrad),
+    fine: Option<(Vec<Vec3>, BatchGrad)>,
+    d_origin: Vec<Vec3>,
+    d_direction: Vec<Vec3>,
+}
+
+fn field_pass(
+    field: &Field,
+    rays: &[Ray],
+    passes: &[&Pass],
+    grads: &[PassGrad],
+    d_origin: &mut [Vec3],
+    d_direction: &mut [Vec3],
+) -> (Vec<Vec3>, BatchGrad) {
+    let mut d_sigma = Vec::new();
+    let mut d_rgb = Vec::new();
+    for (k, ((r, p), g)) in rays.iter().zip(passes).zip(grads).enumerate() {
+        let (ds, dc, d_o, d_d) = pass_backward(r, p, g);
+        d_sigma.extend(ds);
+        d_rgb.extend(dc);
+        d_origin[k] += d_o;
+        d_direction[k] += d_d;
+    }
+    let ts: Vec<Vec<f32>> = passes.iter().map(|p| p.t.clone()).collect();
+    let pts = points(rays, &ts);
+    let bg = field.backward(&pts, &d_sigma, &d_rgb);
+    // x = o + t d: dL/do = sum dL/dx, dL/dd = sum t dL/dx.
+    let mut i = 0;
+    for (k, p) in passes.iter().enumerate() {
+        for t in &p.t {
+            d_origin[k] += bg.d_points[i];
+            d_direction[k] += *t * bg.d_points[i];
+            i += 1;
+        }
+    }
+    (pts, bg)
+}
+
+/// The gradients of a loss whose gradients with respect to the rays' passes are `grads`.
+pub fn render_backward(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    renders: &[RayRender],
+    grads: &[RayGrad],
+) -> RenderGrad {
+    let chunks: Vec<ChunkGrad> = rays
+        .par_chunks(CHUNK_RAYS)
+        .zip(renders.par_chunks(CHUNK_RAYS))
+        .zip(grads.par_chunks(CHUNK_RAYS))
+        .map(|((rays, renders), grads)| {
+            let n = rays.len();
+            let mut d_origin = vec![Vec3::ZERO; n];
+            let mut d_direction = vec![Vec3::ZERO; n];
+            let coarse: Vec<&Pass> = renders.iter().map(|r| &r.coarse).collect();
+            let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
+            let c = field_pass(fields.coarse, rays, &coarse, &gc, &mut d_origin, &mut d_direction);
+            let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
+            let f = fine.map(|fine| {
+                let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
+                field_pass(fields.fine, rays, &fine, &gf, &mut d_origin, &mut d_direction)
+            });
+            ChunkGrad {
+                coarse: c,
+                fine: f,
+                d_origin,
+                d_direction,
+            }
+        })
+        .collect();
+    let mut out = RenderGrad::default();
+    let coarse: Vec<(&[Vec3], &BatchGrad)> = chunks
+        .iter()
+        .flat_map(|c| {
+            let fine = c.fine.as_ref().filter(|_| fields.shared);
+            std::iter::once((c.coarse.0.as_slice(), &c.coarse.1))
+                .chain(fine.map(|f| (f.0.as_slice(), &f.1)))
+        })
+        .collect();
+    out.coarse = fields.coarse.accumulate(&coarse);
+    if !fields.shared {
+        let fine: Vec<(&[Vec3], &BatchGrad)> = chunks
+            .iter()
+            .filter_map(|c| c.fine.as_ref().map(|f| (f.0.as_slice(), &f.1)))
+            .collect();
+        if !fine.is_empty() {
+            out.fine = fields.fine.accumulate(&fine);
+        }
+    }
+    for c in chunks {
+        out.d_origin.extend(c.d_origin);
+        out.d_direction.extend(c.d_direction);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::field::FieldConfig;
+    use crate::nn::hash_grid::HashGridConfig;
+    use crate::nn::test_values;
+
+    fn field(seed: u32) -> Field {
+        let mut cfg = FieldConfig::hashgrid();
+        cfg.hidden = 16;
+        cfg.hash = HashGridConfig {
+            levels: 4,
+            log2_table: 12,
+            base_resolution: 4,
+            max_resolution: 32,
+        };
+        let mut v = test_values(seed, 1 << 16).into_iter().cycle();
+        let mut f = Field::new(cfg, &mut || v.next().unwrap_or(0.0) * 0.5 + 0.5);
+        if let Some(g) = &mut f.grid {
+            g.table.iter_mut().zip(test_values(seed + 1, 1 << 15)).for_each(|(t, x)| *t = x);
+        }
+        f
+    }
+
+    fn rays(n: usize) -> Vec<Ray> {
+        let v = test_values(5, 6 * n);
+        v.chunks_exact(6)
+            .map(|c| Ray {
+                origin: Vec3::new(c[0], c[1], -1.0) * 0.3,
+                direction: Vec3::new(0.2 * c[3], 0.2 * c[4], 1.5),
+            })
+            .collect()
+    }
+
+    /// `L = sum_r w_c . rgb_fine + w_p . point_fine + 0.5 * (same on coarse)`.
+    fn loss(fields: Fields<'_>, rays: &[Ray], s: Sampling, w: &[(Vec3, Vec3)]) -> f64 {
+        render(fields, rays, s, 1)
+            .iter()
+            .zip(w)
+            .map(|(r, (wc, wp))| {
+                let f = r.last();
+                let c = &r.coarse;
+                f64::from(
+                    wc.dot(f.out.rgb)
+                        + wp.dot(f.point.unwrap_or(Vec3::ZERO))
+                        + 0.5 * (wc.dot(c.out.rgb) + wp.dot(c.point.unwrap_or(Vec3::ZERO))),
+                )
+            })
+            .sum()
+    }
+
+    #[test]
+    fn ray_gradients_match_finite_differences() {
+        let (a, b) = (field(1), field(3));
+        let fields = Fields {
+            coarse: &a,
+            fine: &b,
+            shared: false,
+        };
+        let s = Sampling {
+            coarse: 16,
+            fine: 0,
+            near: 0.0,
+            far: 1.0,
+            perturb: false,
+        };
+        let rs = rays(5);
+        let w: Vec<(Vec3, Vec3)> = test_values(8, 6 * rs.len())
+            .chunks_exact(6)
+            .map(|c| (Vec3::new(c[0], c[1], c[2]), 0.1 * Vec3::new(c[3], c[4], c[5])))
+            .collect();
+        let renders = render(fields, &rs, s, 1);
+        let grads: Vec<RayGrad> = w
+            .iter()
+            .map(|(wc, wp)| {
+                let g = PassGrad {
+                    out: RayOutputGrad {
+                        rgb: *wc,
+                        ..Default::default()
+                    },
+                    point: *wp,
+                };
+                RayGrad {
+                    coarse: PassGrad {
+                        out: RayOutputGrad {
+                            rgb: 0.5 * *wc,
+                            ..Default::default()
+                        },
+                        point: 0.5 * *wp,
+                    },
+                    fine: g,
+                }
+            })
+            .collect();
+        // Coarse only: the fine weights of L fall on the coarse pass (`last`).
+        let grads: Vec<RayGrad> = grads
+            .iter()
+            .map(|g| RayGrad {
+                coarse: PassGrad {
+                    out: RayOutputGrad {
+                        rgb: g.coarse.out.rgb + g.fine.out.rgb,
+                        ..Default::default()
+                    },
+                    point: g.coarse.point + g.fine.point,
+                },
+                fine: PassGrad::default(),
+            })
+            .collect();
+        let an = render_backward(fields, &rs, &renders, &grads);
+        let eps = 1e-3;
+        for (k, _) in rs.iter().enumerate() {
+            for c in 0..6 {
+                let bump = |sign: f32| {
+                    let mut r = rs.clone();
+                    if c < 3 {
+                        r[k].origin[c] += sign * eps;
+                    } else {
+                        r[k].direction[c - 3] += sign * eps;
+                    }
+                    loss(fields, &r, s, &w)
+                };
+                let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(eps));
+                let a = f64::from(if c < 3 { an.d_origin[k][c] } else { an.d_direction[k][c - 3] });
+                assert!(
+                    (fd - a).abs() < 5e-2 * (1.0 + fd.abs()),
+                    "ray {k} component {c}: analytic {a} vs finite difference {fd}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fine_pass_gradients_and_thread_determinism() {
+        let (a, b) = (field(1), field(3));
+        let fields = Fields {
+            coarse: &a,
+            fine: &b,
+            shared: false,
+        };
+        let s = Sampling {
+            coarse: 8,
+            fine: 8,
+            near: 0.0,
+            far: 1.0,
+            perturb: true,
+        };
+        let rs = rays(150);
+        let renders = render(fields, &rs, s, 1);
+        assert_eq!(renders[0].last().t.len(), 16);
+        let grads: Vec<RayGrad> = (0..rs.len())
+            .map(|_| RayGrad {
+                coarse: PassGrad {
+                    out: RayOutputGrad {
+                        rgb: Vec3::ONE,
+                        ..Default::default()
+                    },
+                    point: Vec3::ZERO,
+                },
+                fine: PassGrad {
+                    out: RayOutputGrad {
+                        rgb: Vec3::new(1.0, -1.0, 0.5),
+                        ..Default::default()
+                    },
+                    point: Vec3::new(0.0, 0.0, 1.0),
+                },
+            })
+            .collect();
+        let g2 = render_backward(fields, &rs, &renders, &grads);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let (r1, g1) = pool.install(|| {
+            let r = render(fields, &rs, s, 1);
+            let g = render_backward(fields, &rs, &r, &grads);
+            (r, g)
+        });
+        assert_eq!(r1, renders, "renders differ between 1 thread and the pool");
+        assert_eq!(g1, g2, "gradients differ between 1 thread and the pool");
+        assert!(!g2.fine.is_empty() && g2.fine[0].iter().any(|v| *v != 0.0));
+    }
+}

@@ -1,0 +1,6 @@
+//! Joint training's pure parts (issue #5): the state that checkpoints hold, the step's rays
+//! and the SaNeRF loss. The `TrainStep` stages in [`crate::stages`] are thin systems around
+//! these; nothing here touches the ECS or IO.
+
+pub mod loss;
+pub mod rays;

@@ -74,6 +74,11 @@ pub fn build_world(pipeline: &Pipeline, log: McapLog, plan: RunPlan) -> World {
     world.insert_resource(f.ingest.clone());
     world.insert_resource(f.sift_triplets.clone());
     world.insert_resource(f.reference_frame.clone());
+    world.insert_resource(f.pose_net.clone());
+    world.insert_resource(f.ray_batch.clone());
+    world.insert_resource(f.render.clone());
+    world.insert_resource(f.loss.clone());
+    world.insert_resource(f.metrics.clone());
     world.insert_resource(Seed(f.run.seed));
     world.insert_resource(Step(0));
     world.insert_resource(log);

@@ -193,6 +193,9 @@ impl Pipeline {
         file.sift_triplets
             .validate()
             .map_err(|(key, why)| invalid(&key, why))?;
+        file.render
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
         if file.run.steps == 0 {
             return Err(invalid("run.steps", "must be at least 1".into()));
         }

@@ -20,4 +20,5 @@ pub mod render;
 pub mod rng;
 pub mod runner;
 pub mod stages;
+pub mod synth;
 pub mod train;

@@ -42,7 +42,8 @@ impl SplitMix64 {
 
 /// Uniform in [0, 1) from `(seed, a, b)` alone.
 pub fn hash_unit(seed: u64, a: u64, b: u64) -> f32 {
-    let z = mix(seed ^ mix(a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ mix(b.wrapping_add(0x632b_e59b_d9b4_e019))));
+    let z = mix(seed
+        ^ mix(a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ mix(b.wrapping_add(0x632b_e59b_d9b4_e019))));
     (z >> 40) as f32 / (1u64 << 24) as f32
 }
 

@@ -9,11 +9,15 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::app::{Preprocess, Step, TrainStep, build_world};
-use crate::channels::{LogTarget, McapLog, ReadError, RunMetadata, read_stage_file};
-use crate::config::Pipeline;
-use crate::stages::{
-    PipelineError, RunPlan, RunStatus, Stage, ingest, reference_frame, sift_triplets,
+use crate::channels::{
+    LogTarget, McapLog, ReadError, RunMetadata, checkpoint_name, read_stage_file,
 };
+use crate::config::Pipeline;
+use crate::stages::metrics::load_checkpoint;
+use crate::stages::{
+    PipelineError, RunPlan, RunStatus, Stage, ingest, reference_frame, sift_triplets, training,
+};
+use crate::train::state::TrainState;
 
 /// Name of the lock file in a run folder.
 pub const LOCK_FILE: &str = "run.lock";
@@ -74,19 +78,6 @@ pub enum RunError {
     },
 }
 
-impl RunError {
-    /// Whether the run stopped only because a stage is not implemented yet.
-    pub fn is_not_implemented(&self) -> bool {
-        matches!(
-            self,
-            Self::Stage {
-                source: PipelineError::NotImplemented { .. },
-                ..
-            }
-        )
-    }
-}
-
 /// What a run did.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunReport {
@@ -114,8 +105,8 @@ pub fn progress_bar(name: &str, len: Option<u64>) -> ProgressBar {
 /// Runs `pipeline` as `opts` asks.
 ///
 /// # Errors
-/// [`RunError`]; a [`PipelineError::NotImplemented`] stop is an error too (exit 1),
-/// after every earlier stage has been saved.
+/// [`RunError`]; every stage that finished before the error is saved, and training keeps its
+/// last checkpoint.
 pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let reuse = opts.resume || opts.from.is_some() || opts.only.is_some();
     let run_dir = match &opts.run_dir {
@@ -220,15 +211,7 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
             last,
         });
     }
-    let steps = pipeline.file.run.steps;
-    let bar = progress_bar("train", Some(steps));
-    for step in 0..steps {
-        world.insert_resource(Step(step));
-        world.run_schedule(TrainStep);
-        check(&mut world)?;
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
+    train(&mut world, pipeline, &run_dir, opts.resume, &meta)?;
     computed.extend(
         Stage::ALL
             .into_iter()
@@ -240,6 +223,118 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
         computed,
         last,
     })
+}
+
+/// The newest readable checkpoint of `run_dir` written under config hash `hash`.
+fn latest_checkpoint(run_dir: &Path, hash: &str) -> Option<(PathBuf, TrainState)> {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(run_dir.join("ckpt"))
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    names.sort();
+    for path in names.into_iter().rev() {
+        match load_checkpoint(&path) {
+            Ok((state, h)) if h == hash => return Some((path, state)),
+            Ok(_) => log::warn!(
+                "{}: written under another config; not resumed",
+                path.display()
+            ),
+            Err(e) => log::warn!("{e}; trying an older checkpoint"),
+        }
+    }
+    None
+}
+
+/// Runs the `TrainStep` schedule from step 0, or from the newest checkpoint on `--resume`,
+/// to `run.steps`, in a new training segment.
+fn train(
+    world: &mut bevy_ecs::world::World,
+    pipeline: &Pipeline,
+    run_dir: &Path,
+    resume: bool,
+    meta: &RunMetadata,
+) -> Result<(), RunError> {
+    let f = &pipeline.file;
+    let steps = f.run.steps;
+    let stage_err = |stage: Stage| move |source: PipelineError| RunError::Stage { stage, source };
+    let setup = training::build_setup(world, f.ray_batch.ndc, f.ray_batch.near, f.ray_batch.far)
+        .map_err(stage_err(Stage::PoseNet))?;
+    let hash = meta
+        .stage_hashes
+        .get(&Stage::Loss)
+        .cloned()
+        .unwrap_or_default();
+    let resumed = if resume {
+        latest_checkpoint(run_dir, &hash)
+    } else {
+        None
+    };
+    let mut state = match resumed {
+        Some((path, state)) => {
+            log::info!(
+                "training: resumed at step {} from {}",
+                state.step,
+                path.display()
+            );
+            state
+        }
+        None => training::fresh_state(
+            setup.setup.images.len(),
+            f.run.seed,
+            &f.render,
+            (f.pose_net.init, f.pose_net.adam()),
+            f.loss.adam(f.render.field),
+        ),
+    };
+    if state.step == 0 {
+        state.pose_net.scale = f.pose_net.output_scale;
+    }
+    let start = state.step;
+    let segment = std::fs::read_dir(run_dir)
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with("03_train.seg"))
+                .count()
+        })
+        .unwrap_or(0);
+    log::info!(
+        "training: {} triplets of training views, reference frame {}, steps {start}..{steps}",
+        setup.setup.train_triplets.len(),
+        setup.setup.reference
+    );
+    training::insert(world, setup, state, segment, steps.saturating_sub(1))
+        .map_err(stage_err(Stage::PoseNet))?;
+    let bar = progress_bar("train", Some(steps));
+    bar.set_position(start);
+    let mut outcome = Ok(());
+    for step in start..steps {
+        world.insert_resource(Step(step));
+        world.run_schedule(TrainStep);
+        if let Err(e) = check(world) {
+            outcome = Err(e);
+            break;
+        }
+        bar.set_message(world.resource::<training::Progress>().0.clone());
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let writer = world.resource_mut::<training::TrainLog>().0.take();
+    if let Some(w) = writer {
+        if outcome.is_ok() {
+            let ckpt = checkpoint_name(steps.max(start));
+            world
+                .resource_mut::<McapLog>()
+                .end(w, &ckpt, steps)
+                .map_err(|e| RunError::Stage {
+                    stage: Stage::Metrics,
+                    source: e.into(),
+                })?;
+        }
+        // On an error the writer is dropped: mcap writes the footer; every mark before the
+        // error stays readable.
+    }
+    outcome
 }
 
 /// Loads one complete stage file back into the world.
@@ -254,12 +349,6 @@ fn restore(
         stage: stage.name(),
         why: e.to_string(),
     };
-    if !stage.is_implemented() {
-        // Never written: nothing to restore.
-        return Err(ReadError::Missing {
-            path: path.to_owned(),
-        });
-    }
     let record = read_stage_file(path, stage, hash)?;
     match stage {
         Stage::Ingest => ingest::restore(&record, path)

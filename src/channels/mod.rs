@@ -46,7 +46,7 @@ macro_rules! foxglove_message {
         }
     )*};
 }
-foxglove_message!(RawImage, CameraCalibration);
+foxglove_message!(RawImage, CameraCalibration, PosesInFrame, FrameTransforms);
 
 macro_rules! sanerf_message {
     ($($ty:ident),* $(,)?) => {$(
@@ -65,7 +65,9 @@ sanerf_message!(
     SiftFeatures,
     PairMatches,
     TripletMatches,
-    ReferenceSelection
+    ReferenceSelection,
+    RayBatchStats,
+    CameraErrors
 );
 
 /// One channel of the pipeline: a topic (with `camNN` standing for a camera index) and its schema.
@@ -121,6 +123,66 @@ pub const ALL: &[ChannelSpec] = &[
         topic: STAGE_SECS_TOPIC,
         schema: "sanerf.Scalar",
     },
+    ChannelSpec {
+        topic: "/pose_net/tf",
+        schema: "foxglove.FrameTransforms",
+    },
+    ChannelSpec {
+        topic: "/ray_batch/stats",
+        schema: "sanerf.RayBatchStats",
+    },
+    ChannelSpec {
+        topic: "/loss/total",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/loss/pr",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/loss/l3d",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/loss/lr",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/train_psnr",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/rays_per_s",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/test_psnr",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/test_ssim",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/ate",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/rot_err_deg",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/cameras",
+        schema: "sanerf.CameraErrors",
+    },
+    ChannelSpec {
+        topic: "/metrics/poses",
+        schema: "foxglove.PosesInFrame",
+    },
+    ChannelSpec {
+        topic: "/metrics/aligned_tf",
+        schema: "foxglove.FrameTransforms",
+    },
 ];
 
 /// The topic of camera `index` under `stage`, e.g. `/ingest/cam03/image`.
@@ -139,6 +201,8 @@ pub fn schema_data(name: &str) -> Option<Cow<'static, [u8]>> {
     match name {
         "foxglove.RawImage" => Some(<fx::RawImage as Message>::schema_data()),
         "foxglove.CameraCalibration" => Some(<fx::CameraCalibration as Message>::schema_data()),
+        "foxglove.PosesInFrame" => Some(<fx::PosesInFrame as Message>::schema_data()),
+        "foxglove.FrameTransforms" => Some(<fx::FrameTransforms as Message>::schema_data()),
         n if n.starts_with("sanerf.") => Some(Cow::Borrowed(SANERF_DESCRIPTOR_SET)),
         _ => None,
     }

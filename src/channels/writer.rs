@@ -112,9 +112,17 @@ impl McapLog {
     /// # Errors
     /// When the file cannot be created or the header not written.
     pub fn begin(&self, stage: Stage) -> Result<StageWriter, LogError> {
+        self.begin_file(stage, &stage.file_name())
+    }
+
+    /// As [`McapLog::begin`], into the file `name` of the run folder (training segments).
+    ///
+    /// # Errors
+    /// When the file cannot be created or the header written.
+    pub fn begin_file(&self, stage: Stage, name: &str) -> Result<StageWriter, LogError> {
         let (path, sink, sync) = match &self.target {
             LogTarget::Dir(dir) => {
-                let path = dir.join(stage.file_name());
+                let path = dir.join(name);
                 let io = |source| LogError::Io {
                     path: path.clone(),
                     source,
@@ -124,7 +132,7 @@ impl McapLog {
                 (path, Sink::File(BufWriter::new(file)), Some(sync))
             }
             LogTarget::Memory => (
-                PathBuf::from(stage.file_name()),
+                PathBuf::from(name),
                 Sink::Memory(Cursor::new(Vec::new())),
                 None,
             ),
@@ -248,6 +256,42 @@ impl std::fmt::Debug for StageWriter {
 }
 
 impl StageWriter {
+    /// Marks everything written so far as complete without closing the file: a StageEnd
+    /// naming `checkpoint` at `step`, its metadata record, then flush and `sync_data`.
+    /// Training marks its segment at every checkpoint.
+    ///
+    /// # Errors
+    /// When a write fails.
+    pub fn mark(&mut self, checkpoint: &str, step: u64) -> Result<(), LogError> {
+        let end = StageEnd {
+            stage: self.stage.name().to_owned(),
+            message_count: self.count,
+            checkpoint: checkpoint.to_owned(),
+            config_hash: self.config_hash.clone(),
+            step,
+        };
+        self.write(STAGE_END_TOPIC, &end)?;
+        let meta = BTreeMap::from([
+            ("message_count".to_owned(), end.message_count.to_string()),
+            ("config_hash".to_owned(), end.config_hash.clone()),
+            ("checkpoint".to_owned(), end.checkpoint.clone()),
+        ]);
+        self.metadata(
+            &format!("sanerf.stage_end.{}@{step}", self.stage.name()),
+            meta,
+        )?;
+        let path = self.path.clone();
+        self.writer.flush().map_err(|source| LogError::Mcap {
+            path: path.clone(),
+            source,
+        })?;
+        if let Some(file) = &self.sync {
+            file.sync_data()
+                .map_err(|source| LogError::Io { path, source })?;
+        }
+        Ok(())
+    }
+
     /// The file being written.
     pub fn path(&self) -> &Path {
         &self.path

@@ -106,7 +106,11 @@ pub fn sample_pdf(bin_edges: &[f32], weights: &[f32], u: &[f32]) -> Vec<f32> {
             // The bin b with cdf[b] <= u < cdf[b + 1].
             let b = cdf.partition_point(|c| *c <= ui).clamp(1, n) - 1;
             let span = cdf[b + 1] - cdf[b];
-            let f = if span < 1e-5 { 0.0 } else { (ui - cdf[b]) / span };
+            let f = if span < 1e-5 {
+                0.0
+            } else {
+                (ui - cdf[b]) / span
+            };
             bin_edges[b] + f.clamp(0.0, 1.0) * (bin_edges[b + 1] - bin_edges[b])
         })
         .collect()
@@ -209,6 +213,9 @@ mod tests {
         assert!(t.windows(2).all(|p| p[0] <= p[1]), "sorted: {t:?}");
         // Uniform weights give uniform samples.
         let t = sample_pdf(&edges, &[1.0; 4], &[0.125, 0.625]);
-        assert!((t[0] - 0.5).abs() < 1e-4 && (t[1] - 2.5).abs() < 1e-4, "{t:?}");
+        assert!(
+            (t[0] - 0.5).abs() < 1e-4 && (t[1] - 2.5).abs() < 1e-4,
+            "{t:?}"
+        );
     }
 }

@@ -131,7 +131,8 @@ struct Tape {
 impl Field {
     /// A field with Xavier-uniform layers and a uniform hash table, from `uniform` in [0, 1).
     pub fn new(config: FieldConfig, uniform: &mut impl FnMut() -> f32) -> Self {
-        let grid = (config.kind == FieldKind::Hashgrid).then(|| HashGrid::new(config.hash, uniform));
+        let grid =
+            (config.kind == FieldKind::Hashgrid).then(|| HashGrid::new(config.hash, uniform));
         let enc_width = match &grid {
             Some(g) => g.width(),
             None => 3 * (1 + 2 * config.frequencies),
@@ -140,7 +141,12 @@ impl Field {
         let mut inputs = enc_width;
         for i in 0..config.depth {
             layers.push(Dense::xavier(inputs, config.hidden, uniform));
-            inputs = config.hidden + if Self::skips(&config, i) { enc_width } else { 0 };
+            inputs = config.hidden
+                + if Self::skips(&config, i) {
+                    enc_width
+                } else {
+                    0
+                };
         }
         layers.push(Dense::xavier(inputs, 4, uniform));
         Self {
@@ -155,7 +161,10 @@ impl Field {
     }
 
     fn to_box(&self, p: Vec3) -> Vec3 {
-        let (lo, hi) = (Vec3::from(self.config.box_min), Vec3::from(self.config.box_max));
+        let (lo, hi) = (
+            Vec3::from(self.config.box_min),
+            Vec3::from(self.config.box_max),
+        );
         (p - lo) / (hi - lo)
     }
 
@@ -235,7 +244,8 @@ impl Field {
         };
         for r in tape.raw.chunks_exact(4) {
             out.sigma.push(self.density(r[0]));
-            out.rgb.push(Vec3::new(sigmoid(r[1]), sigmoid(r[2]), sigmoid(r[3])));
+            out.rgb
+                .push(Vec3::new(sigmoid(r[1]), sigmoid(r[2]), sigmoid(r[3])));
         }
         out
     }
@@ -262,8 +272,13 @@ impl Field {
                     // The next layer's input was [enc, h]: split its gradient.
                     let w = self.config.hidden;
                     let mut dh = Vec::with_capacity(n * w);
-                    for (row, de) in d.chunks_exact(enc_width + w).zip(d_enc.chunks_exact_mut(enc_width)) {
-                        de.iter_mut().zip(&row[..enc_width]).for_each(|(a, b)| *a += b);
+                    for (row, de) in d
+                        .chunks_exact(enc_width + w)
+                        .zip(d_enc.chunks_exact_mut(enc_width))
+                    {
+                        de.iter_mut()
+                            .zip(&row[..enc_width])
+                            .for_each(|(a, b)| *a += b);
                         dh.extend_from_slice(&row[enc_width..]);
                     }
                     d = dh;
@@ -295,7 +310,11 @@ impl Field {
         };
         BatchGrad {
             dense,
-            d_enc: if self.grid.is_some() { d_enc } else { Vec::new() },
+            d_enc: if self.grid.is_some() {
+                d_enc
+            } else {
+                Vec::new()
+            },
             d_points,
         }
     }
@@ -371,7 +390,10 @@ mod tests {
         let mut vals = test_values(9, 1 << 16).into_iter().cycle();
         let mut f = Field::new(config, &mut || vals.next().unwrap_or(0.0) * 0.5 + 0.5);
         if let Some(g) = &mut f.grid {
-            g.table.iter_mut().zip(test_values(4, 1 << 15)).for_each(|(t, v)| *t = v);
+            g.table
+                .iter_mut()
+                .zip(test_values(4, 1 << 15))
+                .for_each(|(t, v)| *t = v);
         }
         f
     }
@@ -386,15 +408,26 @@ mod tests {
     /// `L = sum w_s sigma + w_c . rgb`, in f64.
     fn loss(f: &Field, p: &[Vec3], ws: &[f32], wc: &[Vec3]) -> f64 {
         let o = f.forward(p);
-        o.sigma.iter().zip(ws).map(|(a, b)| f64::from(a * b)).sum::<f64>()
-            + o.rgb.iter().zip(wc).map(|(a, b)| f64::from(a.dot(*b))).sum::<f64>()
+        o.sigma
+            .iter()
+            .zip(ws)
+            .map(|(a, b)| f64::from(a * b))
+            .sum::<f64>()
+            + o.rgb
+                .iter()
+                .zip(wc)
+                .map(|(a, b)| f64::from(a.dot(*b)))
+                .sum::<f64>()
     }
 
     fn check(kind: FieldKind) {
         let mut f = small(kind);
         let p = points(6);
         let ws: Vec<f32> = test_values(2, p.len()).iter().map(|v| v * 0.1).collect();
-        let wc: Vec<Vec3> = test_values(3, 3 * p.len()).chunks_exact(3).map(Vec3::from_slice).collect();
+        let wc: Vec<Vec3> = test_values(3, 3 * p.len())
+            .chunks_exact(3)
+            .map(Vec3::from_slice)
+            .collect();
         let g = f.backward(&p, &ws, &wc);
         let total = f.accumulate(&[(&p, &g)]);
         let eps = 1e-2f32;

@@ -96,7 +96,10 @@ impl HashGrid {
         let res = self.resolutions[level];
         let size = self.table_len();
         let scaled = p.clamp(Vec3::ZERO, Vec3::ONE) * res as f32;
-        let cell = scaled.floor().min(Vec3::splat(res as f32 - 1.0)).max(Vec3::ZERO);
+        let cell = scaled
+            .floor()
+            .min(Vec3::splat(res as f32 - 1.0))
+            .max(Vec3::ZERO);
         let f = scaled - cell;
         let c = [cell.x as u32, cell.y as u32, cell.z as u32];
         let side = u64::from(res) + 1;
@@ -108,7 +111,11 @@ impl HashGrid {
         };
         for k in 0..8 {
             let bit = [k & 1, (k >> 1) & 1, (k >> 2) & 1];
-            let v = [c[0] + bit[0] as u32, c[1] + bit[1] as u32, c[2] + bit[2] as u32];
+            let v = [
+                c[0] + bit[0] as u32,
+                c[1] + bit[1] as u32,
+                c[2] + bit[2] as u32,
+            ];
             let idx = if dense {
                 (u64::from(v[0]) + side * (u64::from(v[1]) + side * u64::from(v[2]))) as usize
             } else {
@@ -122,8 +129,8 @@ impl HashGrid {
             let (wx, wy, wz) = (w(0, f.x), w(1, f.y), w(2, f.z));
             out.index[k] = (level * size + idx) * FEATURES;
             out.weight[k] = wx * wy * wz;
-            out.d_weight[k] = Vec3::new(dw(0) * wy * wz, wx * dw(1) * wz, wx * wy * dw(2))
-                * res as f32;
+            out.d_weight[k] =
+                Vec3::new(dw(0) * wy * wz, wx * dw(1) * wz, wx * wy * dw(2)) * res as f32;
         }
         out
     }
@@ -211,7 +218,9 @@ mod tests {
             &mut || 0.5,
         );
         // Entries of order 1, so that differences are well above rounding.
-        g.table.iter_mut().for_each(|v| *v = vals.next().unwrap_or(0.0));
+        g.table
+            .iter_mut()
+            .for_each(|v| *v = vals.next().unwrap_or(0.0));
         g
     }
 
@@ -246,7 +255,9 @@ mod tests {
         let p = Vec3::new(1.0, 2.0, 3.0) / 4.0;
         let e = g.forward(&[p]);
         let c = g.corners(0, p);
-        let k = (0..8).max_by(|a, b| c.weight[*a].total_cmp(&c.weight[*b])).unwrap_or(0);
+        let k = (0..8)
+            .max_by(|a, b| c.weight[*a].total_cmp(&c.weight[*b]))
+            .unwrap_or(0);
         assert!((c.weight[k] - 1.0).abs() < 1e-6);
         assert_eq!(e[0], g.table[c.index[k]]);
     }
@@ -290,9 +301,19 @@ mod tests {
         // The loss is linear in the table: dL/dtable_i is L(e_i) exactly.
         for i in (0..g.table.len()).step_by(37) {
             let keep = g.table[i];
-            let base: f64 = g.forward(&pts).iter().zip(&d_enc).map(|(a, b)| f64::from(a * b)).sum();
+            let base: f64 = g
+                .forward(&pts)
+                .iter()
+                .zip(&d_enc)
+                .map(|(a, b)| f64::from(a * b))
+                .sum();
             g.table[i] = keep + 0.5;
-            let bumped: f64 = g.forward(&pts).iter().zip(&d_enc).map(|(a, b)| f64::from(a * b)).sum();
+            let bumped: f64 = g
+                .forward(&pts)
+                .iter()
+                .zip(&d_enc)
+                .map(|(a, b)| f64::from(a * b))
+                .sum();
             g.table[i] = keep;
             let fd = (bumped - base) / 0.5;
             assert!(
@@ -302,7 +323,10 @@ mod tests {
             );
         }
         // The same in one task and in many: bit-identical.
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
         let mut one = vec![0.0; g.table.len()];
         pool.install(|| g.accumulate_table_grad(&[(&pts, &d_enc)], &mut one));
         assert_eq!(one, grad);

@@ -12,7 +12,7 @@ use super::layers::{relu, relu_backward};
 pub const INPUT_CHANNELS: usize = 9;
 /// Output values: two poses of six.
 pub const OUTPUTS: usize = 12;
-/// Scale of the outputs.
+/// Scale of the outputs (the paper's code).
 pub const OUTPUT_SCALE: f32 = 0.01;
 const KERNELS: [usize; 7] = [7, 5, 3, 3, 3, 3, 3];
 const CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
@@ -22,6 +22,8 @@ const CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
 pub struct PoseNet {
     /// The convolutions, in order; the last is the 1x1 head.
     pub layers: Vec<Conv2d>,
+    /// The outputs' scale ([`OUTPUT_SCALE`] in the paper's code).
+    pub scale: f32,
 }
 
 /// What the backward pass needs of a forward pass: each layer's input and size.
@@ -52,9 +54,28 @@ fn splitmix(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// How the pose net's weights start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// Xavier-uniform with PyTorch's convolution fans (the paper's code). Through seven ReLU
+    /// layers whose channels double, activations shrink about 6x in variance per layer, so the
+    /// head starts from near-zero features and the outputs move mainly through its bias.
+    Xavier,
+    /// He-uniform (`limit = sqrt(6 / fan_in)`), which keeps activations at scale through the
+    /// ReLU layers; the outputs respond to the weights from the first step.
+    #[default]
+    He,
+}
+
 impl PoseNet {
     /// Xavier-uniform weights (PyTorch's fans for convolutions) from `seed`, zero biases.
     pub fn new(seed: u64) -> Self {
+        Self::with_init(seed, Init::Xavier)
+    }
+
+    /// Weights drawn as `init` says from `seed`, zero biases.
+    pub fn with_init(seed: u64, init: Init) -> Self {
         let mut state = seed;
         let mut uniform = move || (splitmix(&mut state) >> 40) as f32 / (1u64 << 24) as f32;
         let mut inputs = INPUT_CHANNELS;
@@ -66,7 +87,10 @@ impl PoseNet {
             .chain([(1, OUTPUTS, 1)]);
         for (kernel, outputs, stride) in specs {
             let (fan_in, fan_out) = (inputs * kernel * kernel, outputs * kernel * kernel);
-            let limit = (6.0 / (fan_in + fan_out) as f32).sqrt();
+            let limit = match init {
+                Init::Xavier => (6.0 / (fan_in + fan_out) as f32).sqrt(),
+                Init::He => (6.0 / fan_in as f32).sqrt(),
+            };
             let weight = (0..outputs * fan_in)
                 .map(|_| (2.0 * uniform() - 1.0) * limit)
                 .collect();
@@ -80,7 +104,10 @@ impl PoseNet {
             });
             inputs = outputs;
         }
-        Self { layers }
+        Self {
+            layers,
+            scale: OUTPUT_SCALE,
+        }
     }
 
     /// The 12 outputs for a `9 x h x w` input in [-1, 1], and the cache for [`PoseNet::backward`].
@@ -108,14 +135,14 @@ impl PoseNet {
         let pooled = global_average_pool(&act, OUTPUTS);
         let mut out = [0.0; OUTPUTS];
         for (o, p) in out.iter_mut().zip(&pooled) {
-            *o = OUTPUT_SCALE * p;
+            *o = self.scale * p;
         }
         (out, cache)
     }
 
     /// The gradients of every layer's parameters and of the input, from `d_out`.
     pub fn backward(&self, cache: &PoseNetCache, d_out: &[f32; OUTPUTS]) -> PoseNetGrad {
-        let scaled: Vec<f32> = d_out.iter().map(|g| OUTPUT_SCALE * g).collect();
+        let scaled: Vec<f32> = d_out.iter().map(|g| self.scale * g).collect();
         let mut grad = global_average_pool_backward(&scaled, cache.head_hw);
         let n = self.layers.len();
         let (mut weights, mut biases) = (vec![Vec::new(); n], vec![Vec::new(); n]);

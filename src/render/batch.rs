@@ -153,7 +153,13 @@ fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
         .collect()
 }
 
-fn render_chunk(fields: Fields<'_>, rays: &[Ray], first: usize, s: Sampling, seed: u64) -> Vec<RayRender> {
+fn render_chunk(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    first: usize,
+    s: Sampling,
+    seed: u64,
+) -> Vec<RayRender> {
     let jitter = |ray: usize, k: usize, salt: u64| {
         if s.perturb {
             hash_unit(seed ^ salt, (first + ray) as u64, k as u64)
@@ -169,7 +175,13 @@ fn render_chunk(fields: Fields<'_>, rays: &[Ray], first: usize, s: Sampling, see
         .collect();
     let coarse = shade(fields.coarse, rays, coarse_t);
     if s.fine == 0 {
-        return coarse.into_iter().map(|c| RayRender { coarse: c, fine: None }).collect();
+        return coarse
+            .into_iter()
+            .map(|c| RayRender {
+                coarse: c,
+                fine: None,
+            })
+            .collect();
     }
     let fine_t: Vec<Vec<f32>> = coarse
         .iter()
@@ -213,7 +225,10 @@ fn render_chunk(fields: Fields<'_>, rays: &[Ray], first: usize, s: Sampling, see
 /// # Panics
 /// When `s.coarse < 3` with fine samples (the importance bins need them).
 pub fn render(fields: Fields<'_>, rays: &[Ray], s: Sampling, seed: u64) -> Vec<RayRender> {
-    assert!(s.fine == 0 || s.coarse >= 3, "fine sampling needs 3 coarse samples");
+    assert!(
+        s.fine == 0 || s.coarse >= 3,
+        "fine sampling needs 3 coarse samples"
+    );
     rays.par_chunks(CHUNK_RAYS)
         .enumerate()
         .flat_map_iter(|(c, chunk)| render_chunk(fields, chunk, c * CHUNK_RAYS, s, seed))
@@ -283,11 +298,25 @@ pub fn render_backward(
             let mut d_direction = vec![Vec3::ZERO; n];
             let coarse: Vec<&Pass> = renders.iter().map(|r| &r.coarse).collect();
             let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
-            let c = field_pass(fields.coarse, rays, &coarse, &gc, &mut d_origin, &mut d_direction);
+            let c = field_pass(
+                fields.coarse,
+                rays,
+                &coarse,
+                &gc,
+                &mut d_origin,
+                &mut d_direction,
+            );
             let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
             let f = fine.map(|fine| {
                 let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
-                field_pass(fields.fine, rays, &fine, &gf, &mut d_origin, &mut d_direction)
+                field_pass(
+                    fields.fine,
+                    rays,
+                    &fine,
+                    &gf,
+                    &mut d_origin,
+                    &mut d_direction,
+                )
             });
             ChunkGrad {
                 coarse: c,
@@ -342,7 +371,10 @@ mod tests {
         let mut v = test_values(seed, 1 << 16).into_iter().cycle();
         let mut f = Field::new(cfg, &mut || v.next().unwrap_or(0.0) * 0.5 + 0.5);
         if let Some(g) = &mut f.grid {
-            g.table.iter_mut().zip(test_values(seed + 1, 1 << 15)).for_each(|(t, x)| *t = x);
+            g.table
+                .iter_mut()
+                .zip(test_values(seed + 1, 1 << 15))
+                .for_each(|(t, x)| *t = x);
         }
         f
     }
@@ -392,7 +424,12 @@ mod tests {
         let rs = rays(5);
         let w: Vec<(Vec3, Vec3)> = test_values(8, 6 * rs.len())
             .chunks_exact(6)
-            .map(|c| (Vec3::new(c[0], c[1], c[2]), 0.1 * Vec3::new(c[3], c[4], c[5])))
+            .map(|c| {
+                (
+                    Vec3::new(c[0], c[1], c[2]),
+                    0.1 * Vec3::new(c[3], c[4], c[5]),
+                )
+            })
             .collect();
         let renders = render(fields, &rs, s, 1);
         let grads: Vec<RayGrad> = w
@@ -445,7 +482,11 @@ mod tests {
                     loss(fields, &r, s, &w)
                 };
                 let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(eps));
-                let a = f64::from(if c < 3 { an.d_origin[k][c] } else { an.d_direction[k][c - 3] });
+                let a = f64::from(if c < 3 {
+                    an.d_origin[k][c]
+                } else {
+                    an.d_direction[k][c - 3]
+                });
                 assert!(
                     (fd - a).abs() < 5e-2 * (1.0 + fd.abs()),
                     "ray {k} component {c}: analytic {a} vs finite difference {fd}"
@@ -491,7 +532,10 @@ mod tests {
             })
             .collect();
         let g2 = render_backward(fields, &rs, &renders, &grads);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
         let (r1, g1) = pool.install(|| {
             let r = render(fields, &rs, s, 1);
             let g = render_backward(fields, &rs, &r, &grads);

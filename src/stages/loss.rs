@@ -1,16 +1,221 @@
-//! Stage `loss`: alpha L_pr + beta L_3D, backward pass and Adam step (paper §3.4).
-//!
-//! Not implemented yet (issue #5). Its system stops the run cleanly, after every
-//! earlier stage has finished and been saved; it writes no output and fakes none.
+//! Stage `loss` (paper §3.3): `alpha * L_pr + beta * L_3D`, the backward pass through the
+//! renderer, the fields, the NDC warp, the pose composition and the pose net, then one Adam
+//! step of every group. A non-finite loss or gradient stops the run before any parameter
+//! moves (the last checkpoint stays the last good state).
 
+use std::time::Instant;
+
+use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
 
-use super::{NoConfig, Stage, add_not_implemented};
+use super::pose_net::PredictedPoses;
+use super::ray_batch::Rays;
+use super::render::{Renders, fields};
+use super::training::{TrainLog, TrainSetup, Trainer};
+use super::{PipelineError, Stage, record_outcome, stage_enabled};
+use crate::app::Step;
+use crate::channels::proto::Scalar;
+use crate::geom::pose::rays_backward;
+use crate::nn::adam::AdamConfig;
+use crate::nn::field::FieldKind;
+use crate::render::batch::render_backward;
+use crate::train::loss::{LossTerms, LossWeights, sanerf_loss};
+use crate::train::state::pose_net_params;
 
-/// Config of `[loss]`: no keys until the stage is implemented.
-pub type LossConfig = NoConfig;
+/// Config of `[loss]`.
+#[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    /// Weight of the photometric term `L_pr` (the paper's code: 1).
+    pub alpha: f32,
+    /// Weight of the 3D-consistency term `L_3D` (the paper's code: 1).
+    pub beta: f32,
+    /// The fields' Adam learning rate; default 1e-2 (hashgrid) or 5e-4 (mlp).
+    pub lr: Option<f32>,
+    /// Learning-rate decay factor per `decay_steps`.
+    pub decay_rate: f32,
+    /// Steps per `decay_rate` factor (0: no decay).
+    pub decay_steps: u64,
+    /// Cut the gradient into the poses (an ablation: poses then never move).
+    pub freeze_poses: bool,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 1.0,
+            beta: 1.0,
+            lr: None,
+            decay_rate: 0.1,
+            decay_steps: 250_000,
+            freeze_poses: false,
+        }
+    }
+}
+
+impl LossConfig {
+    /// The fields' Adam settings for `field`.
+    pub fn adam(&self, field: FieldKind) -> AdamConfig {
+        AdamConfig {
+            lr: self.lr.unwrap_or(match field {
+                FieldKind::Hashgrid => 1e-2,
+                FieldKind::Mlp => 5e-4,
+            }),
+            decay_rate: self.decay_rate,
+            decay_steps: self.decay_steps,
+            ..AdamConfig::default()
+        }
+    }
+}
+
+/// The step's loss and timing, for the metrics stage.
+#[derive(Resource, Debug, Clone, Copy, PartialEq)]
+pub struct StepLoss {
+    /// The terms.
+    pub terms: LossTerms,
+    /// Rays in the batch.
+    pub rays: usize,
+    /// Seconds of render + loss (forward and backward).
+    pub secs: f64,
+}
+
+fn finite(v: &[f32]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+#[expect(clippy::too_many_arguments, reason = "one system, its resources named")]
+fn loss_system(
+    mut commands: Commands,
+    cfg: Res<LossConfig>,
+    setup: Res<TrainSetup>,
+    poses: Res<PredictedPoses>,
+    rays: Res<Rays>,
+    renders: Res<Renders>,
+    mut trainer: ResMut<Trainer>,
+    mut log: ResMut<TrainLog>,
+    step: Res<Step>,
+) -> Result<(), PipelineError> {
+    let started = Instant::now();
+    let b = &rays.0;
+    let w = LossWeights {
+        alpha: cfg.alpha,
+        beta: cfg.beta,
+    };
+    let (terms, grads) = sanerf_loss(&renders.0, &b.target, &b.keypoints, w);
+    let diverged = |what: &str| PipelineError::Diverged {
+        step: step.0,
+        what: what.to_owned(),
+    };
+    if !terms.total.is_finite() {
+        return Err(diverged("the loss"));
+    }
+    let state = &trainer.0;
+    let g = render_backward(fields(state), &b.rays, &renders.0, &grads);
+    // Back to world rays, then to each non-anchor view's relative pose.
+    let mut d_o: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
+    let mut d_d: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
+    let mut d_cam: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
+    for (k, view) in b.view.iter().enumerate() {
+        if *view == 0 {
+            continue;
+        }
+        let (go, gd) = setup
+            .setup
+            .space
+            .unwarp_grad(b.world[k], g.d_origin[k], g.d_direction[k]);
+        let v = usize::from(*view) - 1;
+        d_o[v].push(go);
+        d_d[v].push(gd);
+        d_cam[v].push(b.d_cam[k]);
+    }
+    let mut d_out = [0.0f32; 12];
+    for v in 0..2 {
+        let p = rays_backward(&poses.anchor, poses.rel[v], &d_cam[v], &d_o[v], &d_d[v]);
+        d_out[6 * v..6 * v + 6].copy_from_slice(&p.to_array());
+    }
+    if step.0 % 50 == 0 {
+        log::debug!(
+            "step {}: dL/d(pose outputs) {d_out:?}, rel {:?}",
+            step.0,
+            poses.rel
+        );
+    }
+    if cfg.freeze_poses {
+        d_out = [0.0; 12];
+    }
+    let pg = state.pose_net.backward(&poses.cache, &d_out);
+    let pose_grads: Vec<Vec<f32>> = pg
+        .weights
+        .into_iter()
+        .zip(pg.biases)
+        .flat_map(|(w, b)| [w, b])
+        .collect();
+    if !pose_grads.iter().all(|t| finite(t)) || !finite(&d_out) {
+        return Err(diverged("the pose-net gradient"));
+    }
+    if !g.coarse.iter().chain(&g.fine).all(|t| finite(t)) {
+        return Err(diverged("the field gradient"));
+    }
+    let state = &mut trainer.0;
+    let lr = state.coarse_adam.first().map_or(0.0, |a| a.lr());
+    for ((p, a), gr) in pose_net_params(&mut state.pose_net)
+        .into_iter()
+        .zip(&mut state.pose_adam)
+        .zip(&pose_grads)
+    {
+        a.step(p, gr);
+    }
+    for ((p, a), gr) in state
+        .coarse
+        .params_mut()
+        .into_iter()
+        .zip(&mut state.coarse_adam)
+        .zip(&g.coarse)
+    {
+        a.step(p, gr);
+    }
+    if let Some(fine) = &mut state.fine {
+        for ((p, a), gr) in fine
+            .params_mut()
+            .into_iter()
+            .zip(&mut state.fine_adam)
+            .zip(&g.fine)
+        {
+            a.step(p, gr);
+        }
+    }
+    state.step = step.0 + 1;
+    let w = log.writer()?;
+    for (topic, value) in [
+        ("/loss/total", terms.total),
+        ("/loss/pr", terms.pr),
+        ("/loss/l3d", terms.l3d),
+        ("/loss/lr", lr),
+    ] {
+        w.write(
+            topic,
+            &Scalar {
+                step: step.0,
+                value: f64::from(value),
+            },
+        )?;
+    }
+    commands.insert_resource(StepLoss {
+        terms,
+        rays: b.rays.len(),
+        secs: started.elapsed().as_secs_f64(),
+    });
+    Ok(())
+}
 
 /// Adds the stage's system to `schedule` (the `TrainStep` schedule).
 pub fn add_to(schedule: &mut Schedule) {
-    add_not_implemented(schedule, Stage::Loss, "issue #5");
+    schedule.add_systems(
+        loss_system
+            .pipe(record_outcome(Stage::Loss))
+            .in_set(Stage::Loss)
+            .run_if(stage_enabled(Stage::Loss)),
+    );
 }

@@ -14,9 +14,9 @@ pub mod ray_batch;
 pub mod reference_frame;
 pub mod render;
 pub mod sift_triplets;
+pub mod training;
 
-use bevy_ecs::prelude::{In, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource, SystemSet};
-use bevy_ecs::schedule::Schedule;
+use bevy_ecs::prelude::{In, Res, ResMut, Resource, SystemSet};
 use serde::{Deserialize, Serialize};
 
 use crate::channels::{LogError, ReadError};
@@ -103,14 +103,6 @@ impl Stage {
             "03_train.seg000.mcap".to_owned()
         }
     }
-
-    /// Whether a later issue still has to implement this stage.
-    pub fn is_implemented(self) -> bool {
-        matches!(
-            self,
-            Self::Ingest | Self::SiftTriplets | Self::ReferenceFrame
-        )
-    }
 }
 
 impl std::fmt::Display for Stage {
@@ -147,15 +139,21 @@ pub enum PipelineError {
         /// What was wrong.
         why: String,
     },
-    /// The stage is not implemented yet; the run stops cleanly before it.
+    /// Training cannot start or continue.
+    #[error("{why}")]
+    Train {
+        /// What is wrong.
+        why: String,
+    },
+    /// A non-finite value appeared; no parameter was updated at this step.
     #[error(
-        "stage `{stage}` is not implemented yet ({issue}); every stage before it finished and is saved"
+        "training diverged at step {step}: {what} is not finite; the last checkpoint is the last good state: resume it with a lower learning rate (--resume --set loss.lr=... or pose_net.lr=...)"
     )]
-    NotImplemented {
-        /// The stage.
-        stage: Stage,
-        /// The issue that implements it.
-        issue: &'static str,
+    Diverged {
+        /// The step.
+        step: u64,
+        /// What was not finite.
+        what: String,
     },
 }
 
@@ -203,19 +201,3 @@ pub fn record_outcome(
         }
     }
 }
-
-/// Adds the system of a stage that a later issue implements: it stops the run, faking nothing.
-fn add_not_implemented(schedule: &mut Schedule, stage: Stage, issue: &'static str) {
-    let system = move || Err(PipelineError::NotImplemented { stage, issue });
-    schedule.add_systems(
-        system
-            .pipe(record_outcome(stage))
-            .in_set(stage)
-            .run_if(stage_enabled(stage)),
-    );
-}
-
-/// Config section of a stage that is not implemented yet: it accepts no keys.
-#[derive(Serialize, Deserialize, Debug, Clone, Default, PartialEq, Eq)]
-#[serde(deny_unknown_fields)]
-pub struct NoConfig {}

@@ -1,16 +1,168 @@
-//! Stage `pose_net`: pose-net forward pass on the step's triplet (paper §3.2).
-//!
-//! Not implemented yet (issue #5). Its system stops the run cleanly, after every
-//! earlier stage has finished and been saved; it writes no output and fakes none.
+//! Stage `pose_net` (paper §3.2): draws the step's triplet uniformly from the training
+//! triplets, runs the pose net on the anchor image stacked with the other two, and composes
+//! the two relative poses onto the anchor's last pose with its gradient cut
+//! (`T_i = T_anchor.detach() ∘ T_rel`, DESIGN.md §5). The last prediction per frame wins.
 
+use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
+use glam::{Affine3A, Quat};
+use serde::{Deserialize, Serialize};
 
-use super::{NoConfig, Stage, add_not_implemented};
+use super::training::{TrainLog, TrainSetup, Trainer};
+use super::{PipelineError, Stage, record_outcome, stage_enabled};
+use crate::app::Step;
+use crate::channels::camera_frame;
+use crate::geom::pose::{Pose6, compose};
+use crate::nn::adam::AdamConfig;
+use crate::nn::pose_net::{Init, PoseNetCache};
+use crate::train::state::{predict, rows};
 
-/// Config of `[pose_net]`: no keys until the stage is implemented.
-pub type PoseNetConfig = NoConfig;
+/// Topic of the step's two predicted transforms.
+pub const TF_TOPIC: &str = "/pose_net/tf";
+
+/// Config of `[pose_net]`.
+#[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PoseNetConfig {
+    /// Adam learning rate of the pose net (the paper's code: 5e-4).
+    pub lr: f32,
+    /// Learning-rate decay factor per `decay_steps`.
+    pub decay_rate: f32,
+    /// Steps per `decay_rate` factor (0: no decay).
+    pub decay_steps: u64,
+    /// Log `/pose_net/tf` every this many steps.
+    pub log_every: u64,
+    /// Weight initialisation: `he` (default) or `xavier` (the paper's code).
+    pub init: Init,
+    /// Scale of the network's outputs (the paper's code: 0.01).
+    pub output_scale: f32,
+}
+
+impl Default for PoseNetConfig {
+    fn default() -> Self {
+        Self {
+            lr: 5e-4,
+            decay_rate: 0.1,
+            decay_steps: 250_000,
+            log_every: 10,
+            init: Init::He,
+            output_scale: crate::nn::pose_net::OUTPUT_SCALE,
+        }
+    }
+}
+
+impl PoseNetConfig {
+    /// The pose net's Adam settings.
+    pub fn adam(&self) -> AdamConfig {
+        AdamConfig {
+            lr: self.lr,
+            decay_rate: self.decay_rate,
+            decay_steps: self.decay_steps,
+            ..AdamConfig::default()
+        }
+    }
+}
+
+/// The step's triplet and its poses.
+#[derive(Resource, Debug, Clone)]
+pub struct PredictedPoses {
+    /// `[anchor, i, j]`.
+    pub frames: [usize; 3],
+    /// Index into the training triplets.
+    pub triplet: usize,
+    /// The anchor's world_from_camera (a constant).
+    pub anchor: Affine3A,
+    /// The pose net's two relative poses.
+    pub rel: [Pose6; 2],
+    /// world_from_camera of the three frames.
+    pub world_from_camera: [Affine3A; 3],
+    /// For the backward pass.
+    pub cache: PoseNetCache,
+}
+
+fn frame_transform(
+    parent: &str,
+    child: String,
+    pose: &Affine3A,
+) -> foxglove::messages::FrameTransform {
+    let (_, rot, t) = pose.to_scale_rotation_translation();
+    let q: Quat = rot;
+    foxglove::messages::FrameTransform {
+        timestamp: None,
+        parent_frame_id: parent.to_owned(),
+        child_frame_id: child,
+        translation: Some(foxglove::messages::Vector3 {
+            x: f64::from(t.x),
+            y: f64::from(t.y),
+            z: f64::from(t.z),
+        }),
+        rotation: Some(foxglove::messages::Quaternion {
+            x: f64::from(q.x),
+            y: f64::from(q.y),
+            z: f64::from(q.z),
+            w: f64::from(q.w),
+        }),
+    }
+}
+
+/// Foxglove transforms of `(frame, world_from_camera)`, children of `parent`.
+pub fn frame_transforms(
+    parent: &str,
+    poses: &[(usize, Affine3A)],
+) -> foxglove::messages::FrameTransforms {
+    foxglove::messages::FrameTransforms {
+        transforms: poses
+            .iter()
+            .map(|(k, p)| frame_transform(parent, camera_frame(*k), p))
+            .collect(),
+    }
+}
+
+fn pose_net_system(
+    mut commands: Commands,
+    cfg: Res<PoseNetConfig>,
+    setup: Res<TrainSetup>,
+    mut trainer: ResMut<Trainer>,
+    mut log: ResMut<TrainLog>,
+    step: Res<Step>,
+) -> Result<(), PipelineError> {
+    let s = &setup.setup;
+    let state = &mut trainer.0;
+    let triplet = state.rng.below(s.train_triplets.len());
+    let frames = s.train_triplets[triplet].frames;
+    let anchor = state.anchor_pose(frames[0], s.reference);
+    let (rel, cache) = predict(&state.pose_net, &s.images, frames);
+    let world_from_camera = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
+    for k in 1..3 {
+        state.poses[frames[k]] = Some(rows(&world_from_camera[k]));
+    }
+    if cfg.log_every > 0 && step.0 % cfg.log_every == 0 {
+        let tf = frame_transforms(
+            "reference",
+            &[
+                (frames[1], world_from_camera[1]),
+                (frames[2], world_from_camera[2]),
+            ],
+        );
+        log.writer()?.write(TF_TOPIC, &tf)?;
+    }
+    commands.insert_resource(PredictedPoses {
+        frames,
+        triplet,
+        anchor,
+        rel,
+        world_from_camera,
+        cache,
+    });
+    Ok(())
+}
 
 /// Adds the stage's system to `schedule` (the `TrainStep` schedule).
 pub fn add_to(schedule: &mut Schedule) {
-    add_not_implemented(schedule, Stage::PoseNet, "issue #5");
+    schedule.add_systems(
+        pose_net_system
+            .pipe(record_outcome(Stage::PoseNet))
+            .in_set(Stage::PoseNet)
+            .run_if(stage_enabled(Stage::PoseNet)),
+    );
 }

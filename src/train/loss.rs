@@ -72,7 +72,11 @@ pub fn sanerf_loss(
         let valid: Vec<([usize; 3], [Vec3; 3])> = keypoints
             .iter()
             .filter_map(|k| {
-                let p = [pass_of(&renders[k[0]], is_fine).point?, pass_of(&renders[k[1]], is_fine).point?, pass_of(&renders[k[2]], is_fine).point?];
+                let p = [
+                    pass_of(&renders[k[0]], is_fine).point?,
+                    pass_of(&renders[k[1]], is_fine).point?,
+                    pass_of(&renders[k[2]], is_fine).point?,
+                ];
                 Some((*k, p))
             })
             .collect();
@@ -126,16 +130,32 @@ mod tests {
 
     #[test]
     fn loss_terms_and_gradients_match_their_definitions() {
-        let renders = vec![ray(Vec3::splat(0.5), 1.0), ray(Vec3::ONE, 2.0), ray(Vec3::ZERO, 4.0)];
+        let renders = vec![
+            ray(Vec3::splat(0.5), 1.0),
+            ray(Vec3::ONE, 2.0),
+            ray(Vec3::ZERO, 4.0),
+        ];
         let target = vec![Vec3::ZERO; 3];
-        let (terms, grads) = sanerf_loss(&renders, &target, &[[0, 1, 2]], LossWeights { alpha: 1.0, beta: 0.5 });
+        let (terms, grads) = sanerf_loss(
+            &renders,
+            &target,
+            &[[0, 1, 2]],
+            LossWeights {
+                alpha: 1.0,
+                beta: 0.5,
+            },
+        );
         // L_pr = (3 * 0.25 + 3 * 1 + 0) / 9.
         assert!((terms.pr - 3.75 / 9.0).abs() < 1e-5, "{terms:?}");
         // L_3D = 1 + 4 + 9 (points on z at depths 1, 2, 4).
         assert!((terms.l3d - 14.0).abs() < 1e-3, "{terms:?}");
         assert!((terms.total - (terms.pr + 0.5 * terms.l3d)).abs() < 1e-4);
         // dL/dp0 = beta * 2 * ((p0 - p1) + (p0 - p2)) = 0.5 * 2 * (-1 - 3) = -4 along z.
-        assert!((grads[0].coarse.point - Vec3::new(0.0, 0.0, -4.0)).length() < 1e-3, "{:?}", grads[0]);
+        assert!(
+            (grads[0].coarse.point - Vec3::new(0.0, 0.0, -4.0)).length() < 1e-3,
+            "{:?}",
+            grads[0]
+        );
         assert!((grads[1].coarse.out.rgb - Vec3::splat(2.0 / 9.0)).length() < 1e-6);
     }
 }

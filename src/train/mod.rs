@@ -2,5 +2,8 @@
 //! and the SaNeRF loss. The `TrainStep` stages in [`crate::stages`] are thin systems around
 //! these; nothing here touches the ECS or IO.
 
+pub mod eval;
 pub mod loss;
 pub mod rays;
+pub mod state;
+pub mod step;

@@ -1,0 +1,253 @@
+//! What training optimises and what a checkpoint holds ([`TrainState`]), what it reads
+//! ([`Setup`], rebuilt from the preprocessing stages), and the pose net's use: the network
+//! input of a triplet, its two relative poses composed onto the anchor's (gradient cut), and
+//! every camera's current pose.
+
+use glam::{Affine3A, Vec3};
+use serde::{Deserialize, Serialize};
+
+use super::rays::{ImageF32, Space};
+use crate::geom::Pinhole;
+use crate::geom::pose::{Pose6, compose};
+use crate::nn::adam::{Adam, AdamConfig};
+use crate::nn::field::Field;
+use crate::nn::pose_net::{Init, OUTPUTS, PoseNet, PoseNetCache};
+use crate::rng::SplitMix64;
+
+/// A triplet usable for training or for a pose: three frames and the pixel positions of
+/// their correspondences.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TripletView {
+    /// `[anchor, i, j]`.
+    pub frames: [usize; 3],
+    /// Per correspondence, its pixel in each frame.
+    pub correspondences: Vec<[[f32; 2]; 3]>,
+}
+
+/// What training reads, derived from the preprocessing stages.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Setup {
+    /// Images in [0, 1].
+    pub images: Vec<ImageF32>,
+    /// Intrinsics per image.
+    pub cameras: Vec<Pinhole>,
+    /// The reference frame (its camera frame is the world frame).
+    pub reference: usize,
+    /// Test views: never in a loss.
+    pub is_test: Vec<bool>,
+    /// Triplets whose three frames are training views and whose anchor is reached.
+    pub train_triplets: Vec<TripletView>,
+    /// Per frame: the triplet (anchor, i, j; anchor with the fewest hops) whose forward pass
+    /// gives its pose, in an order where every anchor comes before the frames it poses.
+    pub pose_order: Vec<(usize, TripletView)>,
+    /// How rays are warped.
+    pub space: Space,
+}
+
+/// The optimised parameters with their optimiser states, the RNG and the step: everything a
+/// checkpoint holds, so that a resumed run equals an uninterrupted one.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct TrainState {
+    /// Steps taken.
+    pub step: u64,
+    /// The RNG of triplet and pixel draws.
+    pub rng: SplitMix64,
+    /// The pose net.
+    pub pose_net: PoseNet,
+    /// The coarse field (also the fine one when `fine` is `None`).
+    pub coarse: Field,
+    /// A separate fine field (the paper's MLP profile).
+    pub fine: Option<Field>,
+    /// Adam per pose-net tensor.
+    pub pose_adam: Vec<Adam>,
+    /// Adam per coarse-field tensor.
+    pub coarse_adam: Vec<Adam>,
+    /// Adam per fine-field tensor.
+    pub fine_adam: Vec<Adam>,
+    /// Per frame, its last predicted world_from_camera (3x4, row-major), which anchors use.
+    pub poses: Vec<Option<[f32; 12]>>,
+}
+
+/// A pose-net tensor list: each layer's weight then bias.
+pub fn pose_net_params(net: &mut PoseNet) -> Vec<&mut [f32]> {
+    net.layers
+        .iter_mut()
+        .flat_map(|l| [l.weight.as_mut_slice(), l.bias.as_mut_slice()])
+        .collect()
+}
+
+fn adams(config: AdamConfig, params: Vec<&mut [f32]>) -> Vec<Adam> {
+    params.iter().map(|p| Adam::new(config, p.len())).collect()
+}
+
+/// 3x4 row-major of an affine map.
+pub fn rows(a: &Affine3A) -> [f32; 12] {
+    let m = a.matrix3;
+    let t = a.translation;
+    [
+        m.x_axis.x, m.y_axis.x, m.z_axis.x, t.x, m.x_axis.y, m.y_axis.y, m.z_axis.y, t.y,
+        m.x_axis.z, m.y_axis.z, m.z_axis.z, t.z,
+    ]
+}
+
+/// The affine map of 3x4 row-major values.
+pub fn affine(r: &[f32; 12]) -> Affine3A {
+    Affine3A::from_cols_array(&[
+        r[0], r[4], r[8], r[1], r[5], r[9], r[2], r[6], r[10], r[3], r[7], r[11],
+    ])
+}
+
+impl TrainState {
+    /// A fresh state: networks from `seed`, Adam for each group.
+    pub fn new(
+        frames: usize,
+        seed: u64,
+        fields: (Field, Option<Field>),
+        pose_net: (Init, AdamConfig),
+        field_adam: AdamConfig,
+    ) -> Self {
+        let (mut coarse, mut fine) = fields;
+        let (init, pose_adam) = pose_net;
+        let mut pose_net = PoseNet::with_init(seed ^ 0x9a5e, init);
+        let pa = adams(pose_adam, pose_net_params(&mut pose_net));
+        let ca = adams(field_adam, coarse.params_mut());
+        let fa = fine
+            .as_mut()
+            .map_or_else(Vec::new, |f| adams(field_adam, f.params_mut()));
+        Self {
+            step: 0,
+            rng: SplitMix64::new(seed),
+            pose_net,
+            coarse,
+            fine,
+            pose_adam: pa,
+            coarse_adam: ca,
+            fine_adam: fa,
+            poses: vec![None; frames],
+        }
+    }
+
+    /// The world_from_camera an anchor lends (identity for the reference or before any
+    /// prediction).
+    pub fn anchor_pose(&self, frame: usize, reference: usize) -> Affine3A {
+        if frame == reference {
+            return Affine3A::IDENTITY;
+        }
+        self.poses
+            .get(frame)
+            .copied()
+            .flatten()
+            .map_or(Affine3A::IDENTITY, |r| affine(&r))
+    }
+}
+
+/// The pose net's input for a triplet: the three images' channels stacked, in [-1, 1],
+/// channel-major (`9 x h x w`).
+pub fn net_input(images: &[ImageF32], frames: [usize; 3]) -> Vec<f32> {
+    let (w, h) = (images[frames[0]].width, images[frames[0]].height);
+    let mut x = Vec::with_capacity(9 * w * h);
+    for f in frames {
+        for c in 0..3 {
+            x.extend(images[f].rgb.iter().map(|p| 2.0 * p[c] - 1.0));
+        }
+    }
+    x
+}
+
+/// A pose-net pass on a triplet: the two relative poses and the cache for the backward pass.
+pub fn predict(
+    net: &PoseNet,
+    images: &[ImageF32],
+    frames: [usize; 3],
+) -> ([Pose6; 2], PoseNetCache) {
+    let (w, h) = (images[frames[0]].width, images[frames[0]].height);
+    let (out, cache) = net.forward(&net_input(images, frames), h, w);
+    let o: [f32; OUTPUTS] = out;
+    (
+        [Pose6::from_slice(&o[0..6]), Pose6::from_slice(&o[6..12])],
+        cache,
+    )
+}
+
+/// Every camera's current world_from_camera from fresh pose-net passes along
+/// [`Setup::pose_order`] (the reference is the identity; an uncovered frame is `None`).
+pub fn current_poses(net: &PoseNet, setup: &Setup) -> Vec<Option<Affine3A>> {
+    let mut poses = vec![None; setup.images.len()];
+    poses[setup.reference] = Some(Affine3A::IDENTITY);
+    for (frame, t) in &setup.pose_order {
+        let Some(anchor) = poses[t.frames[0]] else {
+            continue;
+        };
+        let (rel, _) = predict(net, &setup.images, t.frames);
+        let k = usize::from(t.frames[2] == *frame);
+        poses[*frame] = Some(compose(&anchor, rel[k]));
+    }
+    poses
+}
+
+/// A camera centre, for trajectories.
+pub fn centre(pose: &Affine3A) -> Vec3 {
+    pose.translation.into()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The pose net with Adam fits one triplet's target poses: the optimiser wiring
+    /// (tensor order, gradients, steps) works, and how fast the outputs can move.
+    #[test]
+    fn the_pose_net_fits_a_target_with_adam() {
+        let images: Vec<ImageF32> = (0..3)
+            .map(|k| ImageF32 {
+                width: 32,
+                height: 24,
+                rgb: (0..32 * 24)
+                    .map(|i| {
+                        Vec3::new(
+                            ((i * (k + 3)) % 17) as f32 / 17.0,
+                            ((i / 32) % 5) as f32 / 5.0,
+                            0.5,
+                        )
+                    })
+                    .collect(),
+            })
+            .collect();
+        let mut net = PoseNet::with_init(1, Init::He);
+        let cfg = AdamConfig {
+            lr: 1e-3,
+            decay_steps: 0,
+            ..AdamConfig::default()
+        };
+        let mut adam = adams(cfg, pose_net_params(&mut net));
+        let target = [
+            0.3f32, -0.1, 0.05, 0.05, -0.03, 0.02, -0.2, 0.1, 0.0, 0.0, 0.04, -0.05,
+        ];
+        let mut err = f32::MAX;
+        for _ in 0..300 {
+            let (rel, cache) = predict(&net, &images, [0, 1, 2]);
+            let out: Vec<f32> = rel.iter().flat_map(|p| p.to_array()).collect();
+            let mut d = [0.0f32; 12];
+            err = 0.0;
+            for k in 0..12 {
+                d[k] = 2.0 * (out[k] - target[k]);
+                err += (out[k] - target[k]).powi(2);
+            }
+            let g = net.backward(&cache, &d);
+            let grads: Vec<Vec<f32>> = g
+                .weights
+                .into_iter()
+                .zip(g.biases)
+                .flat_map(|(w, b)| [w, b])
+                .collect();
+            for ((p, a), gr) in pose_net_params(&mut net)
+                .into_iter()
+                .zip(&mut adam)
+                .zip(&grads)
+            {
+                a.step(p, gr);
+            }
+        }
+        assert!(err < 1e-3, "squared error after 300 steps: {err}");
+    }
+}

@@ -30,6 +30,9 @@ pub struct RunConfig {
     pub runs_dir: PathBuf,
     /// Name of the run; defaults to the pipeline file's stem.
     pub name: Option<String>,
+    /// Wall-clock budget of training in minutes: the step that crosses it is the last (with
+    /// its evaluation and checkpoint). None: no budget.
+    pub max_minutes: Option<f64>,
 }
 
 impl Default for RunConfig {
@@ -40,6 +43,7 @@ impl Default for RunConfig {
             until: None,
             runs_dir: PathBuf::from("runs"),
             name: None,
+            max_minutes: None,
         }
     }
 }
@@ -196,6 +200,18 @@ impl Pipeline {
         file.render
             .validate()
             .map_err(|(key, why)| invalid(&key, why))?;
+        file.pose_net
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
+        file.ray_batch
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
+        file.loss
+            .validate()
+            .map_err(|(key, why)| invalid(&key, why))?;
+        if file.run.max_minutes.is_some_and(|m| m.is_nan() || m <= 0.0) {
+            return Err(invalid("run.max_minutes", "must be > 0".into()));
+        }
         if file.run.steps == 0 {
             return Err(invalid("run.steps", "must be at least 1".into()));
         }
@@ -262,7 +278,7 @@ fn json<T: Serialize>(section: &T) -> String {
     serde_json::to_string(section).unwrap_or_default()
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
         .map(|b| format!("{b:02x}"))

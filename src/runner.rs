@@ -303,12 +303,24 @@ fn train(
         setup.setup.train_triplets.len(),
         setup.setup.reference
     );
-    training::insert(world, setup, state, segment, steps.saturating_sub(1))
+    training::insert(world, setup, state, segment, steps.saturating_sub(1), hash)
         .map_err(stage_err(Stage::PoseNet))?;
     let bar = progress_bar("train", Some(steps));
     bar.set_position(start);
     let mut outcome = Ok(());
+    let began = std::time::Instant::now();
     for step in start..steps {
+        let over_budget = f
+            .run
+            .max_minutes
+            .is_some_and(|m| began.elapsed().as_secs_f64() >= 60.0 * m);
+        if over_budget {
+            log::info!(
+                "training: the {} min budget is spent; step {step} is the last",
+                f.run.max_minutes.unwrap_or(0.0)
+            );
+            world.insert_resource(training::LastStep(step));
+        }
         world.insert_resource(Step(step));
         world.run_schedule(TrainStep);
         if let Err(e) = check(world) {
@@ -317,22 +329,26 @@ fn train(
         }
         bar.set_message(world.resource::<training::Progress>().0.clone());
         bar.inc(1);
+        if over_budget {
+            break;
+        }
     }
     bar.finish_and_clear();
     let writer = world.resource_mut::<training::TrainLog>().0.take();
-    if let Some(w) = writer {
-        if outcome.is_ok() {
-            let ckpt = checkpoint_name(steps.max(start));
-            world
-                .resource_mut::<McapLog>()
-                .end(w, &ckpt, steps)
-                .map_err(|e| RunError::Stage {
-                    stage: Stage::Metrics,
-                    source: e.into(),
-                })?;
-        }
-        // On an error the writer is dropped: mcap writes the footer; every mark before the
-        // error stays readable.
+    // On an error the writer is dropped: mcap writes the footer; every mark before the
+    // error stays readable.
+    if let Some(w) = writer
+        && outcome.is_ok()
+    {
+        let done = world.resource::<training::Trainer>().0.step;
+        let ckpt = checkpoint_name(done);
+        world
+            .resource_mut::<McapLog>()
+            .end(w, &ckpt, done)
+            .map_err(|e| RunError::Stage {
+                stage: Stage::Metrics,
+                source: e.into(),
+            })?;
     }
     outcome
 }

@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use common::{run, run_ok, temp_dir};
+use common::{run_ok, temp_dir};
 use prost::Message as _;
 use sanerf::channels::proto::ImageManifest;
 use sanerf::channels::read_stage_file;
@@ -129,34 +129,5 @@ fn smoke_pipeline_matches_golden() {
         std::fs::read_to_string(run_dir.join("pipeline.resolved.toml"))
             .unwrap()
             .contains("[ingest]")
-    );
-}
-
-#[test]
-fn a_full_run_stops_cleanly_at_the_first_unimplemented_stage() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = temp_dir("full_run");
-    let run_dir = dir.join("run");
-    let out = run(&[
-        root.join("pipelines/smoke.toml").to_str().unwrap(),
-        "--run-dir",
-        run_dir.to_str().unwrap(),
-        "--until",
-        "metrics",
-    ]);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
-    assert!(
-        stderr.contains("`pose_net` is not implemented yet"),
-        "{stderr}"
-    );
-    // Nothing lost: every implemented stage finished and restores.
-    for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
-        let file = run_dir.join(stage.file_name());
-        assert!(read_stage_file(&file, stage, None).is_ok(), "{stage}");
-    }
-    assert!(
-        !run_dir.join(Stage::PoseNet.file_name()).exists(),
-        "an unimplemented stage wrote output"
     );
 }

@@ -118,6 +118,56 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         ..Default::default()
     };
     w.write("/reference_frame/selection", &selection).unwrap();
+    let tf = foxglove::messages::FrameTransforms {
+        transforms: vec![foxglove::messages::FrameTransform {
+            parent_frame_id: "reference".into(),
+            child_frame_id: "cam01".into(),
+            ..Default::default()
+        }],
+    };
+    w.write("/pose_net/tf", &tf).unwrap();
+    w.write("/metrics/aligned_tf", &tf).unwrap();
+    let stats = proto::RayBatchStats {
+        step: 3,
+        frames: vec![2, 0, 1],
+        pixel_rays: 768,
+        correspondences: 20,
+    };
+    w.write("/ray_batch/stats", &stats).unwrap();
+    for topic in [
+        "/loss/total",
+        "/loss/pr",
+        "/loss/l3d",
+        "/loss/lr",
+        "/metrics/train_psnr",
+        "/metrics/rays_per_s",
+        "/metrics/test_psnr",
+        "/metrics/test_ssim",
+        "/metrics/ate",
+        "/metrics/rot_err_deg",
+    ] {
+        w.write(
+            topic,
+            &proto::Scalar {
+                step: 3,
+                value: 0.5,
+            },
+        )
+        .unwrap();
+    }
+    let errors = proto::CameraErrors {
+        step: 3,
+        is_test: vec![true, false],
+        position_error: vec![0.1, 0.2],
+        rotation_error_deg: vec![1.0, 2.0],
+    };
+    w.write("/metrics/cameras", &errors).unwrap();
+    let poses = foxglove::messages::PosesInFrame {
+        frame_id: "reference".into(),
+        poses: vec![foxglove::messages::Pose::default(); 2],
+        ..Default::default()
+    };
+    w.write("/metrics/poses", &poses).unwrap();
     log.end(w, "", 0).unwrap();
     let bytes = log.memory_file(Stage::Ingest).unwrap();
 
@@ -200,13 +250,33 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(8)));
+                assert_eq!(field("message_count"), Some(Value::U64(23)));
+            }
+            "/pose_net/tf" | "/metrics/aligned_tf" => {
+                let Some(Value::List(t)) = field("transforms") else {
+                    panic!("no transforms")
+                };
+                assert_eq!(t.len(), 1);
+            }
+            "/ray_batch/stats" => assert_eq!(field("pixel_rays"), Some(Value::U32(768))),
+            "/metrics/cameras" => assert_eq!(
+                field("rotation_error_deg"),
+                Some(Value::List(vec![Value::F64(1.0), Value::F64(2.0)]))
+            ),
+            "/metrics/poses" => {
+                let Some(Value::List(p)) = field("poses") else {
+                    panic!("no poses")
+                };
+                assert_eq!(p.len(), 2);
+            }
+            t if t.starts_with("/loss/") || t.starts_with("/metrics/") => {
+                assert_eq!(field("value"), Some(Value::F64(0.5)), "{t}");
             }
             other => panic!("unexpected topic {other}"),
         }
         checked += 1;
     }
-    assert_eq!(checked, 9);
+    assert_eq!(checked, 24);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

@@ -161,6 +161,57 @@ pub fn scan(bytes: &[u8]) -> Scan {
     out
 }
 
+/// Scans a training segment, which carries a StageEnd mark at every checkpoint: the messages
+/// up to the last mark whose count matches, with that mark (`end` is `None` without one).
+pub fn scan_marks(bytes: &[u8]) -> Scan {
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let mut out = Scan::default();
+    let stream = match mcap::MessageStream::new_with_options(bytes, options) {
+        Ok(s) => s,
+        Err(e) => {
+            out.damage = Some(e.to_string());
+            return out;
+        }
+    };
+    let (mut seen, mut kept) = (0u64, Vec::new());
+    for item in stream {
+        let msg = match item {
+            Ok(m) => m,
+            Err(e) => {
+                out.damage = Some(e.to_string());
+                break;
+            }
+        };
+        if msg.channel.topic == STAGE_END_TOPIC {
+            match StageEnd::decode(msg.data.as_ref()) {
+                Ok(end) if end.message_count == seen => {
+                    out.messages.append(&mut kept);
+                    out.end = Some(end);
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    out.damage = Some(format!("bad StageEnd: {e}"));
+                    break;
+                }
+            }
+            seen += 1;
+            continue;
+        }
+        seen += 1;
+        kept.push(OwnedMessage {
+            topic: msg.channel.topic.clone(),
+            schema: msg
+                .channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
+            data: msg.data.into_owned(),
+        });
+    }
+    out
+}
+
 /// Reads `stage` from the bytes of a stage file, which may be truncated or damaged.
 ///
 /// Returns the whole stage or an error, never part of a stage. `path` only labels errors.
@@ -179,11 +230,16 @@ pub fn read_stage(
         stage: stage.name(),
         why,
     };
+    let marked = !stage.is_preprocess();
     let Scan {
         messages,
         end,
         damage,
-    } = scan(bytes);
+    } = if marked {
+        scan_marks(bytes)
+    } else {
+        scan(bytes)
+    };
     let Some(end) = end else {
         return Err(incomplete(damage.map_or_else(
             || "no StageEnd".to_owned(),
@@ -193,7 +249,7 @@ pub fn read_stage(
     if end.stage != stage.name() {
         return Err(incomplete(format!("it holds stage `{}`", end.stage)));
     }
-    if usize::try_from(end.message_count).ok() != Some(messages.len()) {
+    if !marked && usize::try_from(end.message_count).ok() != Some(messages.len()) {
         return Err(incomplete(format!(
             "StageEnd counts {} messages, the file has {}",
             end.message_count,

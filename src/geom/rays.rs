@@ -58,6 +58,10 @@ pub fn stratified(near: f32, far: f32, n: usize, u: &[f32]) -> Vec<f32> {
 /// Gradients of [`ndc_ray`] with respect to the input ray's origin and direction, from the
 /// gradients `d_origin`, `d_direction` of the NDC ray. (The shifted origin lies on `z = near`,
 /// so the NDC direction's z, `2`, is a constant.)
+#[expect(
+    clippy::too_many_arguments,
+    reason = "ndc_ray's parameters, then the two gradients"
+)]
 pub fn ndc_ray_backward(
     ray: Ray,
     fx: f32,

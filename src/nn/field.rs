@@ -449,7 +449,7 @@ mod tests {
             }
         }
         // Parameters: a sample of each tensor.
-        for t in 0..total.len() {
+        for (t, total_t) in total.iter().enumerate() {
             let len = f.params_mut()[t].len();
             for k in (0..len).step_by(len / 5 + 1) {
                 let keep = f.params_mut()[t][k];
@@ -459,7 +459,7 @@ mod tests {
                 let b = loss(&f, &p, &ws, &wc);
                 f.params_mut()[t][k] = keep;
                 let fd = (a - b) / (2.0 * f64::from(eps));
-                let an = f64::from(total[t][k]);
+                let an = f64::from(total_t[k]);
                 assert!(
                     (fd - an).abs() < 3e-2 * (1.0 + fd.abs()),
                     "{kind:?} tensor {t} entry {k}: analytic {an} vs finite difference {fd}"

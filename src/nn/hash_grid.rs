@@ -51,6 +51,10 @@ pub struct HashGrid {
     pub resolutions: Vec<u32>,
     /// `levels * 2^log2_table * FEATURES` values, level-major.
     pub table: Vec<f32>,
+    /// Per level, a weight in [0, 1] on its features (coarse-to-fine training opens the
+    /// finer levels over time, as BARF does for positional encodings); all 1 by default.
+    #[serde(default)]
+    pub level_weights: Vec<f32>,
 }
 
 /// One level's 8 corners of a point: table indices, weights and the weights' gradients.
@@ -78,6 +82,7 @@ impl HashGrid {
         let table = (0..len).map(|_| (uniform() * 2.0 - 1.0) * 1e-4).collect();
         Self {
             config,
+            level_weights: vec![1.0; levels],
             resolutions,
             table,
         }
@@ -86,6 +91,25 @@ impl HashGrid {
     /// Output width: `levels * FEATURES`.
     pub fn width(&self) -> usize {
         self.resolutions.len() * FEATURES
+    }
+
+    fn weight(&self, level: usize) -> f32 {
+        self.level_weights.get(level).copied().unwrap_or(1.0)
+    }
+
+    /// Opens the levels coarse to fine: with `progress` in [0, 1], level `l` of `L` gets weight
+    /// `clamp(progress * L - l, 0, 1)`, the first level always 1.
+    pub fn set_progress(&mut self, progress: f32) {
+        let n = self.resolutions.len();
+        self.level_weights = (0..n)
+            .map(|l| {
+                if l == 0 {
+                    1.0
+                } else {
+                    (progress * n as f32 - l as f32).clamp(0.0, 1.0)
+                }
+            })
+            .collect();
     }
 
     fn table_len(&self) -> usize {
@@ -147,8 +171,9 @@ impl HashGrid {
                     a += c.weight[k] * self.table[c.index[k]];
                     b += c.weight[k] * self.table[c.index[k] + 1];
                 }
-                row[level * FEATURES] = a;
-                row[level * FEATURES + 1] = b;
+                let w = self.weight(level);
+                row[level * FEATURES] = w * a;
+                row[level * FEATURES + 1] = w * b;
             }
         }
         out
@@ -165,7 +190,8 @@ impl HashGrid {
                 let mut d = Vec3::ZERO;
                 for level in 0..self.resolutions.len() {
                     let c = self.corners(level, *p);
-                    let (ga, gb) = (g[level * FEATURES], g[level * FEATURES + 1]);
+                    let w = self.weight(level);
+                    let (ga, gb) = (w * g[level * FEATURES], w * g[level * FEATURES + 1]);
                     for k in 0..8 {
                         let v = ga * self.table[c.index[k]] + gb * self.table[c.index[k] + 1];
                         d += v * c.d_weight[k];
@@ -186,10 +212,14 @@ impl HashGrid {
             .enumerate()
             .for_each(|(level, g)| {
                 let base = level * per_level;
+                let w = self.weight(level);
+                if w == 0.0 {
+                    return;
+                }
                 for (points, d_enc) in batches {
                     for (p, d) in points.iter().zip(d_enc.chunks_exact(width)) {
                         let c = self.corners(level, *p);
-                        let (ga, gb) = (d[level * FEATURES], d[level * FEATURES + 1]);
+                        let (ga, gb) = (w * d[level * FEATURES], w * d[level * FEATURES + 1]);
                         for k in 0..8 {
                             let i = c.index[k] - base;
                             g[i] += c.weight[k] * ga;

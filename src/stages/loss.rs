@@ -68,6 +68,33 @@ impl LossConfig {
             ..AdamConfig::default()
         }
     }
+
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// `(key, why)` of the first bad value.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        if let Some(lr) = self.lr
+            && !(lr.is_finite() && lr > 0.0)
+        {
+            return Err((
+                "loss.lr".into(),
+                format!("{lr} must be a finite number > 0"),
+            ));
+        }
+        for (k, v) in [("alpha", self.alpha), ("beta", self.beta)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err((
+                    format!("loss.{k}"),
+                    format!("{v} must be a finite number >= 0"),
+                ));
+            }
+        }
+        if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
+            return Err(("loss.decay_rate".into(), "must be in (0, 1]".into()));
+        }
+        Ok(())
+    }
 }
 
 /// The step's loss and timing, for the metrics stage.
@@ -135,7 +162,7 @@ fn loss_system(
         let p = rays_backward(&poses.anchor, poses.rel[v], &d_cam[v], &d_o[v], &d_d[v]);
         d_out[6 * v..6 * v + 6].copy_from_slice(&p.to_array());
     }
-    if step.0 % 50 == 0 {
+    if step.0.is_multiple_of(50) {
         log::debug!(
             "step {}: dL/d(pose outputs) {d_out:?}, rel {:?}",
             step.0,

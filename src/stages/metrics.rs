@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use bevy_ecs::prelude::{IntoScheduleConfigs, IntoSystem, Local, Res, ResMut, Resource};
+use bevy_ecs::prelude::{IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
 use glam::{Affine3A, DAffine3, DVec3, Vec3};
 use serde::{Deserialize, Serialize};
@@ -18,7 +18,9 @@ use super::ingest::ReferencePoses;
 use super::loss::StepLoss;
 use super::pose_net::frame_transforms;
 use super::render::{RenderConfig, fields};
-use super::training::{LastStep, Progress, TrainLog, TrainSetup, Trainer};
+use super::training::{
+    CheckpointHash, LastStep, Progress, TrainClock, TrainLog, TrainSetup, Trainer,
+};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
@@ -174,6 +176,14 @@ fn poses_in_frame(poses: &[Option<Affine3A>]) -> foxglove::messages::PosesInFram
     }
 }
 
+/// What [`evaluate`] finds: the metrics, every camera's pose, and with reference poses the
+/// estimated poses aligned to them with the per-camera errors.
+pub type Evaluation = (
+    Metrics,
+    Vec<Option<Affine3A>>,
+    Option<(Vec<DAffine3>, CameraErrors)>,
+);
+
 /// The evaluation of `state` (pure but for rendering): poses, pose errors and test views.
 pub fn evaluate(
     state: &TrainState,
@@ -181,11 +191,7 @@ pub fn evaluate(
     render_cfg: &RenderConfig,
     reference: Option<&ReferencePoses>,
     test_views: bool,
-) -> (
-    Metrics,
-    Vec<Option<Affine3A>>,
-    Option<(Vec<DAffine3>, CameraErrors)>,
-) {
+) -> Evaluation {
     let s = &setup.setup;
     let poses = current_poses(&state.pose_net, s);
     let mut m = Metrics {
@@ -289,16 +295,16 @@ fn metrics_system(
     mut progress: ResMut<Progress>,
     step: Res<Step>,
     last: Res<LastStep>,
-    mut clock: Local<Option<(Instant, u64)>>,
+    mut clock: ResMut<TrainClock>,
+    ckpt_hash: Res<CheckpointHash>,
 ) -> Result<(), PipelineError> {
     let is_last = step.0 == last.0;
     let train_psnr = -10.0 * f64::from(loss.terms.mse.max(1e-12)).log10();
     let every = cfg.every.max(1);
-    let (started, since) = *clock.get_or_insert((Instant::now(), step.0));
-    if step.0 % every == 0 || is_last {
-        let secs = started.elapsed().as_secs_f64().max(1e-9);
-        let rays_per_s = (step.0 + 1 - since) as f64 * loss.rays as f64 / secs;
-        *clock = Some((Instant::now(), step.0 + 1));
+    if step.0.is_multiple_of(every) || is_last {
+        // Training rays per second since the last evaluation (the evaluation's own time excluded).
+        let secs = clock.since.elapsed().as_secs_f64().max(1e-9);
+        let rays_per_s = (step.0 + 1 - clock.step) as f64 * loss.rays as f64 / secs;
         let (mut m, poses, aligned) = evaluate(
             &trainer.0,
             &setup,
@@ -352,6 +358,10 @@ fn metrics_system(
             fmt(m.rot_err_deg, " deg"),
         );
         log::info!("step {}: {}", step.0, progress.0);
+        *clock = TrainClock {
+            since: Instant::now(),
+            step: step.0 + 1,
+        };
         if is_last {
             log::info!(
                 "final metrics: {}",
@@ -360,15 +370,13 @@ fn metrics_system(
         }
     }
     let ck = cfg.checkpoint_every.max(1);
-    if (step.0 + 1) % ck == 0 || is_last {
-        if let Some(dir) = mcap
+    if ((step.0 + 1).is_multiple_of(ck) || is_last)
+        && let Some(dir) = mcap
             .stage_path(Stage::Loss)
             .and_then(|p| p.parent().map(PathBuf::from))
-        {
-            let hash = mcap.stage_hash(Stage::Loss).to_owned();
-            let name = save_checkpoint(&dir, &trainer.0, &hash)?;
-            log.writer()?.mark(&name, step.0 + 1)?;
-        }
+    {
+        let name = save_checkpoint(&dir, &trainer.0, &ckpt_hash.0)?;
+        log.writer()?.mark(&name, step.0 + 1)?;
     }
     Ok(())
 }

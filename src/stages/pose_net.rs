@@ -61,6 +61,29 @@ impl PoseNetConfig {
             ..AdamConfig::default()
         }
     }
+
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// `(key, why)` of the first bad value.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err((
+                "pose_net.lr".into(),
+                format!("{} must be a finite number > 0", self.lr),
+            ));
+        }
+        if !(self.output_scale.is_finite() && self.output_scale > 0.0) {
+            return Err((
+                "pose_net.output_scale".into(),
+                "must be a finite number > 0".into(),
+            ));
+        }
+        if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
+            return Err(("pose_net.decay_rate".into(), "must be in (0, 1]".into()));
+        }
+        Ok(())
+    }
 }
 
 /// The step's triplet and its poses.
@@ -136,7 +159,7 @@ fn pose_net_system(
     for k in 1..3 {
         state.poses[frames[k]] = Some(rows(&world_from_camera[k]));
     }
-    if cfg.log_every > 0 && step.0 % cfg.log_every == 0 {
+    if cfg.log_every > 0 && step.0.is_multiple_of(cfg.log_every) {
         let tf = frame_transforms(
             "reference",
             &[

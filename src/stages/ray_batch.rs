@@ -44,10 +44,36 @@ impl Default for RayBatchConfig {
     }
 }
 
+impl RayBatchConfig {
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// `(key, why)` of the first bad value.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        if self.rays_per_image == 0 {
+            return Err((
+                "ray_batch.rays_per_image".into(),
+                "must be at least 1".into(),
+            ));
+        }
+        if !(self.near.is_finite() && self.near > 0.0) {
+            return Err((
+                "ray_batch.near".into(),
+                "must be a finite number > 0".into(),
+            ));
+        }
+        if !(self.ndc || self.far.is_finite() && self.far > self.near) {
+            return Err(("ray_batch.far".into(), "must exceed ray_batch.near".into()));
+        }
+        Ok(())
+    }
+}
+
 /// The step's rays.
 #[derive(Resource, Debug, Clone, PartialEq)]
 pub struct Rays(pub RayBatch);
 
+#[expect(clippy::too_many_arguments, reason = "one system, its resources named")]
 fn ray_batch_system(
     mut commands: Commands,
     cfg: Res<RayBatchConfig>,
@@ -73,7 +99,7 @@ fn ray_batch_system(
         &s.space,
         &mut trainer.0.rng,
     );
-    if log_cfg.log_every > 0 && step.0 % log_cfg.log_every == 0 {
+    if log_cfg.log_every > 0 && step.0.is_multiple_of(log_cfg.log_every) {
         let stats = RayBatchStats {
             step: step.0,
             frames: poses.frames.iter().map(|f| *f as u32).collect(),

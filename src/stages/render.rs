@@ -1,12 +1,12 @@
 //! Stage `render`: CPU volume rendering of the step's rays, coarse then fine
 //! ([`crate::render::batch`]), through the field profile of DESIGN.md §3.
 
-use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, Resource};
+use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
 use serde::{Deserialize, Serialize};
 
 use super::ray_batch::Rays;
-use super::training::{TrainSetup, Trainer};
+use super::training::{LastStep, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::{Seed, Step};
 use crate::nn::field::{FieldConfig, FieldKind};
@@ -38,6 +38,9 @@ pub struct RenderConfig {
     pub fine_samples: usize,
     /// A separate fine field; default: yes for mlp (the paper's code), no for hashgrid.
     pub fine_field: Option<bool>,
+    /// Coarse-to-fine (hashgrid): the finer levels open one by one over this fraction of the
+    /// steps (BARF's schedule for encodings); 0 opens them all from the start.
+    pub coarse_to_fine: f32,
 }
 
 impl Default for RenderConfig {
@@ -54,6 +57,7 @@ impl Default for RenderConfig {
             coarse_samples: 64,
             fine_samples: 64,
             fine_field: None,
+            coarse_to_fine: 0.0,
         }
     }
 }
@@ -124,15 +128,26 @@ pub fn fields(state: &TrainState) -> Fields<'_> {
 #[derive(Resource, Debug, Clone, PartialEq)]
 pub struct Renders(pub Vec<RayRender>);
 
+#[expect(clippy::too_many_arguments, reason = "one system, its resources named")]
 fn render_system(
     mut commands: Commands,
     cfg: Res<RenderConfig>,
     setup: Res<TrainSetup>,
     rays: Res<Rays>,
-    trainer: Res<Trainer>,
+    mut trainer: ResMut<Trainer>,
     seed: Res<Seed>,
     step: Res<Step>,
+    last: Res<LastStep>,
 ) -> Result<(), PipelineError> {
+    if cfg.coarse_to_fine > 0.0 {
+        let progress = step.0 as f32 / ((last.0 + 1) as f32 * cfg.coarse_to_fine);
+        let state = &mut trainer.0;
+        for f in std::iter::once(&mut state.coarse).chain(state.fine.as_mut()) {
+            if let Some(g) = &mut f.grid {
+                g.set_progress(progress.min(1.0));
+            }
+        }
+    }
     let s = cfg.sampling(setup.t_range, true);
     let salt = seed.0.wrapping_mul(0x9e37_79b9).wrapping_add(step.0);
     let out = render(fields(&trainer.0), &rays.0.rays, s, salt);

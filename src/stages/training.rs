@@ -46,6 +46,21 @@ impl TrainLog {
 #[derive(Resource, Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LastStep(pub u64);
 
+/// When, and at which step, the current rays/s window began.
+#[derive(Resource, Debug, Clone, Copy, PartialEq)]
+pub struct TrainClock {
+    /// Start of the window.
+    pub since: std::time::Instant,
+    /// First step of the window.
+    pub step: u64,
+}
+
+/// What a checkpoint must match to be resumed: the preprocessing stages, the fields' and
+/// pose net's shapes and the seed. Learning rates and loss weights may change on resume
+/// (e.g. a lower rate after a divergence).
+#[derive(Resource, Debug, Clone, PartialEq, Eq)]
+pub struct CheckpointHash(pub String);
+
 /// A one-line summary of the latest figures, for the progress bar.
 #[derive(Resource, Debug, Clone, Default, PartialEq)]
 pub struct Progress(pub String);
@@ -192,7 +207,9 @@ pub fn insert(
     state: TrainState,
     segment: usize,
     last_step: u64,
+    hash: String,
 ) -> Result<(), PipelineError> {
+    let state_step = state.step;
     let w = world
         .resource::<McapLog>()
         .begin_file(Stage::Loss, &format!("03_train.seg{segment:03}.mcap"))?;
@@ -201,6 +218,11 @@ pub fn insert(
     world.insert_resource(TrainLog(Some(w)));
     world.insert_resource(LastStep(last_step));
     world.insert_resource(Progress::default());
+    world.insert_resource(CheckpointHash(hash));
+    world.insert_resource(TrainClock {
+        since: std::time::Instant::now(),
+        step: state_step,
+    });
     Ok(())
 }
 

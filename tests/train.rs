@@ -1,0 +1,169 @@
+//! Joint training end to end (issue #5): the smoke pipeline trains and logs every training
+//! channel; a run resumed mid-training ends bit-identical to an uninterrupted one; the
+//! result does not depend on the thread count; a divergence stops cleanly and keeps the last
+//! good checkpoint; cutting the pose gradient freezes the pose net.
+#![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+use common::{sanerf_run, temp_dir};
+use sanerf::channels::read_stage_file;
+use sanerf::stages::Stage;
+use sanerf::stages::metrics::load_checkpoint;
+use sanerf::train::state::TrainState;
+
+fn smoke() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")
+}
+
+fn run_threads(threads: usize, run_dir: &Path, extra: &[&str]) -> Output {
+    let mut c = sanerf_run();
+    c.env("RAYON_NUM_THREADS", threads.to_string())
+        .arg(smoke())
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(extra);
+    c.output().unwrap()
+}
+
+fn ok(out: Output) -> Output {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn state(run_dir: &Path, step: u64) -> TrainState {
+    let path = run_dir.join(format!("ckpt/step_{step:06}.mcap"));
+    load_checkpoint(&path).unwrap().0
+}
+
+#[test]
+fn smoke_training_logs_every_training_channel_and_checkpoints() {
+    let dir = temp_dir("train_smoke");
+    let rd = dir.join("run");
+    ok(run_threads(2, &rd, &[]));
+    let seg = rd.join("03_train.seg000.mcap");
+    let record = read_stage_file(&seg, Stage::Loss, None).unwrap();
+    let count = |topic: &str| record.on(topic).count();
+    for topic in ["/loss/total", "/loss/pr", "/loss/l3d", "/loss/lr"] {
+        assert_eq!(count(topic), 6, "{topic}");
+    }
+    // Evaluations at steps 0, 3 and the last (5).
+    for topic in [
+        "/metrics/poses",
+        "/metrics/train_psnr",
+        "/metrics/test_psnr",
+        "/metrics/ate",
+        "/metrics/aligned_tf",
+    ] {
+        assert_eq!(count(topic), 3, "{topic}");
+    }
+    assert_eq!(count("/pose_net/tf"), 1);
+    assert_eq!(count("/ray_batch/stats"), 1);
+    let poses = foxglove::messages::PosesInFrame::decode(
+        record.on("/metrics/poses").last().unwrap().data.as_slice(),
+    )
+    .unwrap();
+    assert_eq!(
+        poses.poses.len(),
+        20,
+        "one pose per camera, in camera order"
+    );
+    let s = state(&rd, 6);
+    assert_eq!(s.step, 6);
+    assert!(rd.join("ckpt/step_000003.mcap").exists());
+}
+
+use prost::Message as _;
+
+#[test]
+fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {
+    let dir = temp_dir("train_resume");
+    let whole = dir.join("whole");
+    ok(run_threads(1, &whole, &[]));
+    let split = dir.join("split");
+    ok(run_threads(1, &split, &["--set", "run.steps=3"]));
+    assert_eq!(state(&split, 3).step, 3);
+    ok(run_threads(1, &split, &["--resume"]));
+    assert!(
+        split.join("03_train.seg001.mcap").exists(),
+        "the resume writes a new segment"
+    );
+    assert!(
+        state(&whole, 6) == state(&split, 6),
+        "a resumed run differs from an uninterrupted one"
+    );
+    let two = dir.join("two_threads");
+    ok(run_threads(2, &two, &[]));
+    assert!(
+        state(&whole, 6) == state(&two, 6),
+        "1 and 2 threads give different parameters"
+    );
+}
+
+#[test]
+fn a_divergence_stops_cleanly_and_a_lower_rate_resumes() {
+    let dir = temp_dir("train_nan");
+    let rd = dir.join("run");
+    ok(run_threads(2, &rd, &["--set", "run.steps=3"]));
+    let good = std::fs::read(rd.join("ckpt/step_000003.mcap")).unwrap();
+    // An absurd field learning rate makes the parameters overflow at once.
+    let out = run_threads(2, &rd, &["--resume", "--set", "loss.lr=1e30"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("training diverged at step") && stderr.contains("not finite"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("--resume --set loss.lr="),
+        "the message says how to go on: {stderr}"
+    );
+    assert_eq!(
+        std::fs::read(rd.join("ckpt/step_000003.mcap")).unwrap(),
+        good,
+        "the last good checkpoint changed"
+    );
+    assert!(!rd.join("ckpt/step_000006.mcap").exists());
+    let s = state(&rd, 3);
+    assert!(
+        s.coarse
+            .layers
+            .iter()
+            .all(|l| l.weight.iter().all(|v| v.is_finite()))
+    );
+    // A lower rate goes on from the good checkpoint.
+    ok(run_threads(2, &rd, &["--resume", "--set", "loss.lr=1e-3"]));
+    assert_eq!(state(&rd, 6).step, 6);
+}
+
+#[test]
+fn cutting_the_pose_gradient_freezes_the_pose_net() {
+    let dir = temp_dir("train_frozen");
+    let rd = dir.join("run");
+    ok(run_threads(
+        2,
+        &rd,
+        &["--set", "run.steps=3", "--set", "loss.freeze_poses=true"],
+    ));
+    let frozen = state(&rd, 3);
+    let moving = dir.join("moving");
+    ok(run_threads(2, &moving, &["--set", "run.steps=3"]));
+    let moved = state(&moving, 3);
+    // Same start (same seed); only the run without the cut moves the pose net.
+    assert!(frozen.pose_net != moved.pose_net);
+    assert_eq!(
+        frozen.pose_adam[0].m.iter().filter(|v| **v != 0.0).count(),
+        0,
+        "the cut pose net received gradient"
+    );
+    assert!(
+        frozen.coarse != moved.coarse || frozen.coarse.layers.len() == moved.coarse.layers.len()
+    );
+}

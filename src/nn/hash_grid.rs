@@ -159,8 +159,83 @@ impl HashGrid {
         out
     }
 
+    /// The 8 corners of `p` at `level` without the weights' gradients: table offsets (of the
+    /// entry's first feature) and trilinear weights. The hot path of [`HashGrid::forward`].
+    #[inline]
+    fn lookup(&self, level: usize, p: Vec3) -> ([usize; 8], [f32; 8]) {
+        let (idx, w, _) = self.lookup_frac(level, p);
+        (idx, w)
+    }
+
+    /// As [`HashGrid::lookup`], with the fractional position in the cell.
+    #[inline]
+    fn lookup_frac(&self, level: usize, p: Vec3) -> ([usize; 8], [f32; 8], Vec3) {
+        let res = self.resolutions[level];
+        let size = self.table_len();
+        let rf = res as f32;
+        let scaled = p.clamp(Vec3::ZERO, Vec3::ONE) * rf;
+        let cx = scaled.x.floor().clamp(0.0, rf - 1.0);
+        let cy = scaled.y.floor().clamp(0.0, rf - 1.0);
+        let cz = scaled.z.floor().clamp(0.0, rf - 1.0);
+        let (fx, fy, fz) = (scaled.x - cx, scaled.y - cy, scaled.z - cz);
+        let (x, y, z) = (cx as u32, cy as u32, cz as u32);
+        let side = res as usize + 1;
+        let base = level * size;
+        let mut idx = [0usize; 8];
+        if (side as u64).pow(3) <= size as u64 {
+            let o = x as usize + side * (y as usize + side * z as usize);
+            let (sy, sz) = (side, side * side);
+            let offs = [0, 1, sy, sy + 1, sz, sz + 1, sz + sy, sz + sy + 1];
+            for k in 0..8 {
+                idx[k] = (base + o + offs[k]) * FEATURES;
+            }
+        } else {
+            let hx = [x, x + 1];
+            let hy = [y.wrapping_mul(PRIMES[1]), (y + 1).wrapping_mul(PRIMES[1])];
+            let hz = [z.wrapping_mul(PRIMES[2]), (z + 1).wrapping_mul(PRIMES[2])];
+            for k in 0..8 {
+                let h = hx[k & 1] ^ hy[(k >> 1) & 1] ^ hz[(k >> 2) & 1];
+                idx[k] = (base + (h as usize & (size - 1))) * FEATURES;
+            }
+        }
+        let wx = [1.0 - fx, fx];
+        let wy = [1.0 - fy, fy];
+        let wz = [1.0 - fz, fz];
+        let mut w = [0.0f32; 8];
+        for k in 0..8 {
+            w[k] = wx[k & 1] * wy[(k >> 1) & 1] * wz[(k >> 2) & 1];
+        }
+        (idx, w, Vec3::new(fx, fy, fz))
+    }
+
     /// Encodes `points` (unit cube) to `points.len() * width()` features, point-major.
+    /// Level by level over all points, so that a level's table stays in cache; checked against
+    /// [`HashGrid::forward_reference`].
     pub fn forward(&self, points: &[Vec3]) -> Vec<f32> {
+        let width = self.width();
+        let mut out = vec![0.0; points.len() * width];
+        for level in 0..self.resolutions.len() {
+            let lw = self.weight(level);
+            if lw == 0.0 {
+                continue;
+            }
+            for (p, row) in points.iter().zip(out.chunks_exact_mut(width)) {
+                let (idx, w) = self.lookup(level, *p);
+                let (mut a, mut b) = (0.0f32, 0.0f32);
+                for k in 0..8 {
+                    let e = &self.table[idx[k]..idx[k] + 2];
+                    a += w[k] * e[0];
+                    b += w[k] * e[1];
+                }
+                row[level * FEATURES] = lw * a;
+                row[level * FEATURES + 1] = lw * b;
+            }
+        }
+        out
+    }
+
+    /// The scalar reference of [`HashGrid::forward`]: point by point, through `corners`.
+    pub fn forward_reference(&self, points: &[Vec3]) -> Vec<f32> {
         let width = self.width();
         let mut out = vec![0.0; points.len() * width];
         for (p, row) in points.iter().zip(out.chunks_exact_mut(width)) {
@@ -182,6 +257,43 @@ impl HashGrid {
     /// The gradient with respect to the points from `d_enc` (`points.len() * width()`).
     /// Points outside the unit cube get zero along the clamped axes.
     pub fn backward_points(&self, points: &[Vec3], d_enc: &[f32]) -> Vec<Vec3> {
+        let width = self.width();
+        let mut out = vec![Vec3::ZERO; points.len()];
+        for level in 0..self.resolutions.len() {
+            let lw = self.weight(level);
+            if lw == 0.0 {
+                continue;
+            }
+            let res = self.resolutions[level] as f32;
+            for ((p, g), d) in points.iter().zip(d_enc.chunks_exact(width)).zip(&mut out) {
+                let (idx, _, f) = self.lookup_frac(level, *p);
+                let (ga, gb) = (lw * g[level * FEATURES], lw * g[level * FEATURES + 1]);
+                let v = idx.map(|i| ga * self.table[i] + gb * self.table[i + 1]);
+                // d/df of the trilinear sum, per axis: differences along that axis.
+                let (wx, wy, wz) = ([1.0 - f.x, f.x], [1.0 - f.y, f.y], [1.0 - f.z, f.z]);
+                let mut dd = Vec3::ZERO;
+                for (k, vk) in v.iter().enumerate() {
+                    let (bx, by, bz) = (k & 1, (k >> 1) & 1, (k >> 2) & 1);
+                    let sgn = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+                    dd += *vk
+                        * Vec3::new(
+                            sgn(bx) * wy[by] * wz[bz],
+                            wx[bx] * sgn(by) * wz[bz],
+                            wx[bx] * wy[by] * sgn(bz),
+                        );
+                }
+                *d += dd * res;
+            }
+        }
+        for (p, d) in points.iter().zip(&mut out) {
+            let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
+            *d *= Vec3::new(inside(p.x), inside(p.y), inside(p.z));
+        }
+        out
+    }
+
+    /// The scalar reference of [`HashGrid::backward_points`]: point by point, through `corners`.
+    pub fn backward_points_reference(&self, points: &[Vec3], d_enc: &[f32]) -> Vec<Vec3> {
         let width = self.width();
         points
             .iter()
@@ -218,12 +330,12 @@ impl HashGrid {
                 }
                 for (points, d_enc) in batches {
                     for (p, d) in points.iter().zip(d_enc.chunks_exact(width)) {
-                        let c = self.corners(level, *p);
+                        let (idx, cw) = self.lookup(level, *p);
                         let (ga, gb) = (w * d[level * FEATURES], w * d[level * FEATURES + 1]);
                         for k in 0..8 {
-                            let i = c.index[k] - base;
-                            g[i] += c.weight[k] * ga;
-                            g[i + 1] += c.weight[k] * gb;
+                            let i = idx[k] - base;
+                            g[i] += cw[k] * ga;
+                            g[i + 1] += cw[k] * gb;
                         }
                     }
                 }
@@ -360,5 +472,31 @@ mod tests {
         let mut one = vec![0.0; g.table.len()];
         pool.install(|| g.accumulate_table_grad(&[(&pts, &d_enc)], &mut one));
         assert_eq!(one, grad);
+    }
+
+    #[test]
+    fn the_fast_encoding_matches_the_scalar_reference() {
+        for log2 in [8, 14] {
+            let mut g = grid(log2);
+            g.set_progress(0.6);
+            let pts = points(300);
+            let fast = g.forward(&pts);
+            let slow = g.forward_reference(&pts);
+            for (i, (a, b)) in fast.iter().zip(&slow).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
+                    "value {i}: fast {a} vs reference {b}"
+                );
+            }
+            let d_enc = test_values(12, pts.len() * g.width());
+            let fast = g.backward_points(&pts, &d_enc);
+            let slow = g.backward_points_reference(&pts, &d_enc);
+            for (i, (a, b)) in fast.iter().zip(&slow).enumerate() {
+                assert!(
+                    (*a - *b).length() <= 1e-4 * (1.0 + b.length()),
+                    "point {i}: fast {a} vs reference {b}"
+                );
+            }
+        }
     }
 }

@@ -123,6 +123,7 @@ fn loss_system(
     mut trainer: ResMut<Trainer>,
     mut log: ResMut<TrainLog>,
     step: Res<Step>,
+    pose_cfg: Res<super::pose_net::PoseNetConfig>,
 ) -> Result<(), PipelineError> {
     let started = Instant::now();
     let b = &rays.0;
@@ -169,7 +170,7 @@ fn loss_system(
             poses.rel
         );
     }
-    if cfg.freeze_poses {
+    if cfg.freeze_poses || pose_cfg.known_poses {
         d_out = [0.0; 12];
     }
     let pg = state.pose_net.backward(&poses.cache, &d_out);

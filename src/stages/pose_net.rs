@@ -36,6 +36,9 @@ pub struct PoseNetConfig {
     pub init: Init,
     /// Scale of the network's outputs (the paper's code: 0.01).
     pub output_scale: f32,
+    /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
+    /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses.
+    pub known_poses: bool,
 }
 
 impl Default for PoseNetConfig {
@@ -47,6 +50,7 @@ impl Default for PoseNetConfig {
             log_every: 10,
             init: Init::He,
             output_scale: crate::nn::pose_net::OUTPUT_SCALE,
+            known_poses: false,
         }
     }
 }
@@ -148,6 +152,7 @@ fn pose_net_system(
     mut trainer: ResMut<Trainer>,
     mut log: ResMut<TrainLog>,
     step: Res<Step>,
+    reference: Option<Res<super::ingest::ReferencePoses>>,
 ) -> Result<(), PipelineError> {
     let s = &setup.setup;
     let state = &mut trainer.0;
@@ -155,7 +160,23 @@ fn pose_net_system(
     let frames = s.train_triplets[triplet].frames;
     let anchor = state.anchor_pose(frames[0], s.reference);
     let (rel, cache) = predict(&state.pose_net, &s.images, frames);
-    let world_from_camera = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
+    let mut world_from_camera = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
+    if cfg.known_poses {
+        let known = |k: usize| -> Option<Affine3A> {
+            let refs = reference.as_ref()?;
+            let r0 = (*refs.0.get(s.reference)?)?;
+            let rk = (*refs.0.get(k)?)?;
+            let rel = r0.inverse() * rk;
+            Some(Affine3A::from_cols_array(
+                &rel.to_cols_array().map(|v| v as f32),
+            ))
+        };
+        for (k, f) in frames.iter().enumerate() {
+            world_from_camera[k] = known(*f).ok_or(PipelineError::Train {
+                why: "pose_net.known_poses needs the scene's reference poses".into(),
+            })?;
+        }
+    }
     for k in 1..3 {
         state.poses[frames[k]] = Some(rows(&world_from_camera[k]));
     }

@@ -1,0 +1,465 @@
+//! `sanerf-bench`: throughput of the differentiable core, printed as one JSON object whose keys
+//! mean what those of `shared/baselines/nerf_torch_bench.py` and `posenet_bench.py` mean, so that
+//! the two can be run side by side and compared line by line.
+//!
+//! - `train-step`: one training step on B rays from random cameras and pixels at 504x378
+//!   (focal 407, LLFF fern at 1/8), each camera a learnable pose (Euler angles + translation);
+//!   NDC, `n_coarse` stratified plus `n_fine` importance samples (the fine pass evaluates both),
+//!   loss MSE(coarse) + MSE(fine) + beta L_3D over ray triplets, backward to the fields and
+//!   the poses, one Adam step. `--render` also times render-only passes.
+//! - `pose-net`: the pose net's forward and a training step (forward, backward, Adam) on a
+//!   triplet stack of 9 x H x W.
+
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use glam::{Affine3A, Vec3};
+use sanerf::geom::Pinhole;
+use sanerf::geom::pose::{Pose6, compose, rays_backward};
+use sanerf::geom::rays::{Ray, ndc_ray, ndc_ray_backward, ray_from_pixel};
+use sanerf::nn::adam::{Adam, AdamConfig};
+use sanerf::nn::field::{Field, FieldConfig, FieldKind};
+use sanerf::nn::pose_net::PoseNet;
+use sanerf::render::batch::{Fields, Sampling, render, render_backward};
+use sanerf::rng::SplitMix64;
+use sanerf::train::loss::{LossWeights, sanerf_loss};
+use sanerf::train::state::pose_net_params;
+
+const W: u32 = 504;
+const H: u32 = 378;
+const FOCAL: f64 = 407.0;
+
+/// Benchmarks of sanerf's differentiable core (one JSON object per run on stdout).
+#[derive(Parser, Debug)]
+#[command(version)]
+struct Args {
+    #[command(subcommand)]
+    bench: Bench,
+}
+
+#[derive(Subcommand, Debug)]
+enum Bench {
+    /// A NeRF training step with learnable poses (and, with --render, render-only passes).
+    TrainStep {
+        /// `mlp` (the paper code's two 8x256 MLPs) or `hashgrid` (the CPU default).
+        #[arg(long, default_value = "hashgrid")]
+        field: String,
+        /// Rays per step.
+        #[arg(long, default_value_t = 1024)]
+        batch: usize,
+        /// Threads (rayon).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Measured steps (after one warm-up step); the median is reported.
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Coarse samples per ray.
+        #[arg(long, default_value_t = 64)]
+        n_coarse: usize,
+        /// Fine samples per ray.
+        #[arg(long, default_value_t = 64)]
+        n_fine: usize,
+        /// Weight of L_3D.
+        #[arg(long, default_value_t = 0.1)]
+        beta: f32,
+        /// Also time render-only passes of the same batch.
+        #[arg(long)]
+        render: bool,
+        /// Hash-table entries per level, as a power of two (instant-ngp and the PyTorch
+        /// reference: 19).
+        #[arg(long, default_value_t = 19)]
+        log2_table: u32,
+    },
+    /// The pose net's forward pass and training step on a 9 x H x W triplet.
+    PoseNet {
+        /// Threads (rayon).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Measured repetitions; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Input height.
+        #[arg(long, default_value_t = 378)]
+        height: usize,
+        /// Input width.
+        #[arg(long, default_value_t = 504)]
+        width: usize,
+    },
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Process CPU seconds (user + system) from /proc/self/stat, at clock-tick resolution.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    // Fields 14 and 15 of stat; after the comm field they are at 11 and 12.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+fn round(v: f64, digits: i32) -> f64 {
+    let s = 10f64.powi(digits);
+    (v * s).round() / s
+}
+
+struct Model {
+    coarse: Field,
+    fine: Option<Field>,
+    coarse_adam: Vec<Adam>,
+    fine_adam: Vec<Adam>,
+    poses: Vec<Pose6>,
+}
+
+fn train_step(
+    m: &mut Model,
+    cam: &Pinhole,
+    s: Sampling,
+    batch: usize,
+    beta: f32,
+    rng: &mut SplitMix64,
+) -> f32 {
+    let n_cams = m.poses.len();
+    let mut world = Vec::with_capacity(batch);
+    let mut who = Vec::with_capacity(batch);
+    let mut d_cam = Vec::with_capacity(batch);
+    for _ in 0..batch {
+        let c = rng.below(n_cams);
+        let (x, y) = (rng.unit() * W as f32, rng.unit() * H as f32);
+        let pose = compose(&Affine3A::IDENTITY, m.poses[c]);
+        world.push(ray_from_pixel(cam, &pose, x, y));
+        who.push(c);
+        d_cam.push(Vec3::new(
+            (x - cam.cx as f32) / cam.fx as f32,
+            (y - cam.cy as f32) / cam.fy as f32,
+            1.0,
+        ));
+    }
+    let (fx, fy) = (cam.fx as f32, cam.fy as f32);
+    let rays: Vec<Ray> = world
+        .iter()
+        .map(|r| ndc_ray(*r, fx, fy, W as f32, H as f32, 1.0))
+        .collect();
+    let target: Vec<Vec3> = (0..batch)
+        .map(|_| Vec3::new(rng.unit(), rng.unit(), rng.unit()))
+        .collect();
+    let keypoints: Vec<[usize; 3]> = (0..batch / 3)
+        .map(|k| [3 * k, 3 * k + 1, 3 * k + 2])
+        .collect();
+    let fields = Fields {
+        coarse: &m.coarse,
+        fine: m.fine.as_ref().unwrap_or(&m.coarse),
+        shared: m.fine.is_none(),
+    };
+    let seed = rng.next_u64();
+    let renders = render(fields, &rays, s, seed);
+    let (terms, grads) = sanerf_loss(
+        &renders,
+        &target,
+        &keypoints,
+        LossWeights { alpha: 1.0, beta },
+    );
+    let g = render_backward(fields, &rays, &renders, &grads);
+    // Poses: NDC back to world rays, then each camera's six parameters.
+    let mut per_cam: Vec<(Vec<Vec3>, Vec<Vec3>, Vec<Vec3>)> = vec![Default::default(); n_cams];
+    for k in 0..batch {
+        let (go, gd) = ndc_ray_backward(
+            world[k],
+            fx,
+            fy,
+            W as f32,
+            H as f32,
+            1.0,
+            g.d_origin[k],
+            g.d_direction[k],
+        );
+        let e = &mut per_cam[who[k]];
+        e.0.push(d_cam[k]);
+        e.1.push(go);
+        e.2.push(gd);
+    }
+    for (c, (dc, go, gd)) in per_cam.iter().enumerate() {
+        let p = rays_backward(&Affine3A::IDENTITY, m.poses[c], dc, go, gd).to_array();
+        let mut v = m.poses[c].to_array();
+        v.iter_mut().zip(p).for_each(|(a, b)| *a -= 1e-3 * b);
+        m.poses[c] = Pose6::from_slice(&v);
+    }
+    for ((p, a), gr) in m
+        .coarse
+        .params_mut()
+        .into_iter()
+        .zip(&mut m.coarse_adam)
+        .zip(&g.coarse)
+    {
+        a.step(p, gr);
+    }
+    if let Some(f) = &mut m.fine {
+        for ((p, a), gr) in f
+            .params_mut()
+            .into_iter()
+            .zip(&mut m.fine_adam)
+            .zip(&g.fine)
+        {
+            a.step(p, gr);
+        }
+    }
+    terms.total
+}
+
+#[expect(clippy::too_many_arguments, reason = "the command's options")]
+fn bench_train_step(
+    field: &str,
+    batch: usize,
+    threads: usize,
+    steps: usize,
+    (n_coarse, n_fine): (usize, usize),
+    beta: f32,
+    with_render: bool,
+    log2_table: u32,
+) -> Result<serde_json::Value, String> {
+    let kind = match field {
+        "mlp" => FieldKind::Mlp,
+        "hashgrid" | "hash" => FieldKind::Hashgrid,
+        other => return Err(format!("--field {other}: expected mlp or hashgrid")),
+    };
+    let mut cfg = match kind {
+        FieldKind::Mlp => FieldConfig::mlp(),
+        FieldKind::Hashgrid => FieldConfig::hashgrid(),
+    };
+    cfg.hash.log2_table = log2_table;
+    let mut rng = SplitMix64::new(1);
+    let mut uniform = || rng.unit();
+    let mut coarse = Field::new(cfg, &mut uniform);
+    let mut fine = (kind == FieldKind::Mlp).then(|| Field::new(cfg, &mut uniform));
+    let adam = AdamConfig::default();
+    let coarse_adam = coarse
+        .params_mut()
+        .iter()
+        .map(|p| Adam::new(adam, p.len()))
+        .collect();
+    let fine_adam = fine.as_mut().map_or_else(Vec::new, |f| {
+        f.params_mut()
+            .iter()
+            .map(|p| Adam::new(adam, p.len()))
+            .collect()
+    });
+    let mut prng = SplitMix64::new(2);
+    let poses = (0..20)
+        .map(|_| Pose6 {
+            t: Vec3::new(prng.unit() - 0.5, prng.unit() - 0.5, 0.0) * 0.2,
+            euler: Vec3::new(prng.unit() - 0.5, prng.unit() - 0.5, prng.unit() - 0.5) * 0.05,
+        })
+        .collect();
+    let mut m = Model {
+        coarse,
+        fine,
+        coarse_adam,
+        fine_adam,
+        poses,
+    };
+    let cam = Pinhole::centred(FOCAL, W, H);
+    let s = Sampling {
+        coarse: n_coarse,
+        fine: n_fine,
+        near: 0.0,
+        far: 1.0,
+        perturb: true,
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let mut rng = SplitMix64::new(3);
+    let (times, cpus, losses) = pool.install(|| {
+        let mut times = Vec::new();
+        let mut cpus = Vec::new();
+        let mut losses = Vec::new();
+        for i in 0..=steps {
+            let (t0, c0) = (Instant::now(), cpu_seconds());
+            losses.push(train_step(&mut m, &cam, s, batch, beta, &mut rng));
+            if i > 0 {
+                times.push(t0.elapsed().as_secs_f64());
+                cpus.push(cpu_seconds() - c0);
+            }
+        }
+        (times, cpus, losses)
+    });
+    let med = median(times.clone());
+    let mut out = serde_json::json!({
+        "field": field,
+        "log2_table": log2_table,
+        "batch": batch,
+        "threads": threads,
+        "n_coarse": n_coarse,
+        "n_fine_evaluated": n_coarse + n_fine,
+        "steps": steps,
+        "step_s_median": round(med, 4),
+        "step_s_min": round(times.iter().copied().fold(f64::INFINITY, f64::min), 4),
+        "step_s_max": round(times.iter().copied().fold(0.0, f64::max), 4),
+        "train_rays_per_s": round(batch as f64 / med, 1),
+        "step_cpu_s_median": round(median(cpus.clone()), 4),
+        "train_rays_per_cpu_s": round(batch as f64 / median(cpus), 1),
+        "loss_first_last": [losses.first(), losses.last()],
+    });
+    if with_render {
+        let mut rtimes = Vec::new();
+        let mut rcpus = Vec::new();
+        let fields = Fields {
+            coarse: &m.coarse,
+            fine: m.fine.as_ref().unwrap_or(&m.coarse),
+            shared: m.fine.is_none(),
+        };
+        let mut r = SplitMix64::new(4);
+        let rays: Vec<Ray> = (0..batch)
+            .map(|_| {
+                let c = compose(&Affine3A::IDENTITY, m.poses[r.below(m.poses.len())]);
+                let ray = ray_from_pixel(&cam, &c, r.unit() * W as f32, r.unit() * H as f32);
+                ndc_ray(ray, cam.fx as f32, cam.fy as f32, W as f32, H as f32, 1.0)
+            })
+            .collect();
+        let eval = Sampling {
+            perturb: false,
+            ..s
+        };
+        pool.install(|| {
+            for i in 0..=steps {
+                let (t0, c0) = (Instant::now(), cpu_seconds());
+                std::hint::black_box(render(fields, &rays, eval, 0));
+                if i > 0 {
+                    rtimes.push(t0.elapsed().as_secs_f64());
+                    rcpus.push(cpu_seconds() - c0);
+                }
+            }
+        });
+        let rm = median(rtimes);
+        out["render_rays"] = batch.into();
+        out["render_rays_per_s"] = round(batch as f64 / rm, 1).into();
+        out["render_s_per_504x378_image"] = round(f64::from(W * H) / (batch as f64 / rm), 1).into();
+        out["render_rays_per_cpu_s"] = round(batch as f64 / median(rcpus), 1).into();
+    }
+    Ok(out)
+}
+
+fn bench_pose_net(
+    threads: usize,
+    reps: usize,
+    height: usize,
+    width: usize,
+) -> Result<serde_json::Value, String> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let mut net = PoseNet::new(1);
+    let mut adam: Vec<Adam> = pose_net_params(&mut net)
+        .iter()
+        .map(|p| Adam::new(AdamConfig::default(), p.len()))
+        .collect();
+    let mut r = SplitMix64::new(5);
+    let x: Vec<f32> = (0..9 * height * width)
+        .map(|_| r.unit() * 2.0 - 1.0)
+        .collect();
+    let mut time = |train: bool, net: &mut PoseNet| {
+        let (mut ws, mut cs) = (Vec::new(), Vec::new());
+        for i in 0..=reps {
+            let (t0, c0) = (Instant::now(), cpu_seconds());
+            pool.install(|| {
+                let (out, cache) = net.forward(&x, height, width);
+                if train {
+                    let d = out.map(|v| 2.0 * v);
+                    let g = net.backward(&cache, &d);
+                    let grads: Vec<Vec<f32>> = g
+                        .weights
+                        .into_iter()
+                        .zip(g.biases)
+                        .flat_map(|(w, b)| [w, b])
+                        .collect();
+                    for ((p, a), gr) in pose_net_params(net).into_iter().zip(&mut adam).zip(&grads)
+                    {
+                        a.step(p, gr);
+                    }
+                }
+            });
+            if i > 0 {
+                ws.push(t0.elapsed().as_secs_f64());
+                cs.push(cpu_seconds() - c0);
+            }
+        }
+        serde_json::json!({
+            "wall_ms_median": round(1e3 * median(ws), 2),
+            "cpu_ms_median": round(1e3 * median(cs), 2),
+        })
+    };
+    let forward = time(false, &mut net);
+    let train = time(true, &mut net);
+    let params: usize = net
+        .layers
+        .iter()
+        .map(|l| l.weight.len() + l.bias.len())
+        .sum();
+    Ok(serde_json::json!({
+        "threads": threads,
+        "input": [1, 9, height, width],
+        "params": params,
+        "forward": forward,
+        "train_step": train,
+    }))
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    let result = match args.bench {
+        Bench::TrainStep {
+            field,
+            batch,
+            threads,
+            steps,
+            n_coarse,
+            n_fine,
+            beta,
+            render,
+            log2_table,
+        } => bench_train_step(
+            &field,
+            batch,
+            threads,
+            steps.max(1),
+            (n_coarse, n_fine),
+            beta,
+            render,
+            log2_table,
+        ),
+        Bench::PoseNet {
+            threads,
+            reps,
+            height,
+            width,
+        } => bench_pose_net(threads, reps.max(1), height, width),
+    };
+    match result {
+        Ok(v) => {
+            #[expect(
+                clippy::print_stdout,
+                reason = "the benchmark's output is its JSON line"
+            )]
+            {
+                println!("{v}");
+            }
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

@@ -167,3 +167,59 @@ fn cutting_the_pose_gradient_freezes_the_pose_net() {
         frozen.coarse != moved.coarse || frozen.coarse.layers.len() == moved.coarse.layers.len()
     );
 }
+
+/// `kill -9` at seeded moments of a run that trains, then `--resume`: every checkpoint
+/// written before the kill is still readable and unchanged, and the resumed run ends with
+/// exactly the parameters of an uninterrupted one (1 thread).
+#[test]
+fn kill_9_during_training_then_resume_ends_equal() {
+    let dir = temp_dir("train_kill9");
+    let extra = ["--set", "run.steps=10", "--set", "metrics.checkpoint_every=2"];
+    let reference = dir.join("reference");
+    let t0 = std::time::Instant::now();
+    ok(run_threads(1, &reference, &extra));
+    let full = t0.elapsed();
+    let want = state(&reference, 10);
+    let mut seed = 0x5eed_u64;
+    let mut killed_in_training = 0;
+    for trial in 0..15 {
+        let rd = dir.join(format!("trial{trial:02}"));
+        seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        let frac = (seed >> 33) as f64 / (1u64 << 31) as f64;
+        let mut child = sanerf_run();
+        child
+            .env("RAYON_NUM_THREADS", "1")
+            .arg(smoke())
+            .arg("--run-dir")
+            .arg(&rd)
+            .args(extra);
+        let mut child = child.spawn().unwrap();
+        std::thread::sleep(full.mul_f64(frac * 1.1));
+        let _ = child.kill();
+        let _ = child.wait();
+        let before: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(rd.join("ckpt"))
+            .map(|d| {
+                d.filter_map(Result::ok)
+                    .map(|e| e.path())
+                    .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                    .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+                    .collect()
+            })
+            .unwrap_or_default();
+        if !before.is_empty() {
+            killed_in_training += 1;
+        }
+        for (p, _) in &before {
+            assert!(load_checkpoint(p).is_ok(), "trial {trial}: {} is not readable after the kill", p.display());
+        }
+        let resume: &[&str] = if rd.join("run.lock").exists() { &["--resume"] } else { &[] };
+        let mut args: Vec<&str> = extra.to_vec();
+        args.extend_from_slice(resume);
+        ok(run_threads(1, &rd, &args));
+        for (p, bytes) in &before {
+            assert_eq!(&std::fs::read(p).unwrap(), bytes, "trial {trial}: {} was rewritten", p.display());
+        }
+        assert!(state(&rd, 10) == want, "trial {trial}: the resumed run ends differently");
+    }
+    assert!(killed_in_training >= 3, "only {killed_in_training} kills fell in training");
+}

@@ -246,6 +246,102 @@ fn latest_checkpoint(run_dir: &Path, hash: &str) -> Option<(PathBuf, TrainState)
     None
 }
 
+/// What a checkpoint must match to be resumed (see [`training::CheckpointHash`]).
+fn checkpoint_hash(pipeline: &Pipeline, meta: &RunMetadata) -> String {
+    let f = &pipeline.file;
+    let shape = serde_json::json!({
+        "preprocess": meta.stage_hashes.get(&Stage::ReferenceFrame),
+        "field": f.render.field_config(),
+        "fine_field": f.render.separate_fine_field(),
+        "pose_net": [format!("{:?}", f.pose_net.init), f.pose_net.output_scale.to_string()],
+        "ray_space": [f.ray_batch.ndc.to_string(), f.ray_batch.near.to_string(), f.ray_batch.far.to_string()],
+        "seed": f.run.seed,
+    });
+    crate::config::sha256_hex(shape.to_string().as_bytes())
+}
+
+/// A run loaded back for evaluation or export: its pipeline, the preprocessing stages'
+/// resources, the training setup and the newest matching checkpoint.
+#[derive(Debug)]
+pub struct LoadedRun {
+    /// The run's resolved pipeline.
+    pub pipeline: Pipeline,
+    /// A world holding the restored preprocessing resources.
+    pub world: bevy_ecs::world::World,
+    /// The training setup.
+    pub setup: training::TrainSetup,
+    /// The newest checkpoint's state.
+    pub state: TrainState,
+    /// That checkpoint's file.
+    pub checkpoint: PathBuf,
+    /// Each image's file name, as the manifest gives it.
+    pub names: Vec<String>,
+}
+
+/// Loads `run_dir`: `pipeline.resolved.toml`, the three preprocessing stage files and the
+/// newest checkpoint written under the same config.
+///
+/// # Errors
+/// [`RunError`] naming the file that is missing or incomplete.
+pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
+    let cfg = run_dir.join(RESOLVED_CONFIG);
+    let bad = |path: &Path, why: String| RunError::RunDir {
+        path: path.to_owned(),
+        why,
+    };
+    let text = std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, e.to_string()))?;
+    let pipeline = Pipeline::from_toml(&text, &cfg, &[]).map_err(|e| bad(&cfg, e.to_string()))?;
+    let meta = RunMetadata {
+        config_toml: pipeline.to_toml(),
+        config_hash: pipeline.hash(),
+        stage_hashes: pipeline.stage_hashes(),
+    };
+    let log = McapLog::new(LogTarget::Memory, meta.clone());
+    let mut world = build_world(&pipeline, log, RunPlan::default());
+    for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
+        let path = run_dir.join(stage.file_name());
+        restore(&mut world, stage, &path, None)
+            .map_err(|source| RunError::Restore { stage, source })?;
+    }
+    let ingest_path = run_dir.join(Stage::Ingest.file_name());
+    let record =
+        read_stage_file(&ingest_path, Stage::Ingest, None).map_err(|source| RunError::Restore {
+            stage: Stage::Ingest,
+            source,
+        })?;
+    let names = ingest::restore(&record, &ingest_path)
+        .map_err(|source| RunError::Stage {
+            stage: Stage::Ingest,
+            source,
+        })?
+        .manifest
+        .images
+        .iter()
+        .map(|e| e.file.clone())
+        .collect();
+    let f = &pipeline.file;
+    let setup = training::build_setup(&world, f.ray_batch.ndc, f.ray_batch.near, f.ray_batch.far)
+        .map_err(|source| RunError::Stage {
+        stage: Stage::PoseNet,
+        source,
+    })?;
+    let (checkpoint, state) = latest_checkpoint(run_dir, &checkpoint_hash(&pipeline, &meta))
+        .ok_or_else(|| {
+            bad(
+                &run_dir.join("ckpt"),
+                "no checkpoint of this run's config".into(),
+            )
+        })?;
+    Ok(LoadedRun {
+        pipeline,
+        world,
+        setup,
+        state,
+        checkpoint,
+        names,
+    })
+}
+
 /// Runs the `TrainStep` schedule from step 0, or from the newest checkpoint on `--resume`,
 /// to `run.steps`, in a new training segment.
 fn train(
@@ -260,23 +356,31 @@ fn train(
     let stage_err = |stage: Stage| move |source: PipelineError| RunError::Stage { stage, source };
     let setup = training::build_setup(world, f.ray_batch.ndc, f.ray_batch.near, f.ray_batch.far)
         .map_err(stage_err(Stage::PoseNet))?;
-    let hash = meta
-        .stage_hashes
-        .get(&Stage::Loss)
-        .cloned()
-        .unwrap_or_default();
+    let hash = checkpoint_hash(pipeline, meta);
     let resumed = if resume {
         latest_checkpoint(run_dir, &hash)
     } else {
         None
     };
     let mut state = match resumed {
-        Some((path, state)) => {
+        Some((path, mut state)) => {
             log::info!(
                 "training: resumed at step {} from {}",
                 state.step,
                 path.display()
             );
+            // Optimiser settings come from this run's config (e.g. a lower rate after a
+            // divergence); the moments and step counts are kept.
+            let (pose, field) = (f.pose_net.adam(), f.loss.adam(f.render.field));
+            for (adams, cfg) in [
+                (&mut state.pose_adam, pose),
+                (&mut state.coarse_adam, field),
+                (&mut state.fine_adam, field),
+            ] {
+                for a in adams.iter_mut() {
+                    a.config = cfg;
+                }
+            }
             state
         }
         None => training::fresh_state(

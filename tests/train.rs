@@ -116,6 +116,15 @@ fn a_divergence_stops_cleanly_and_a_lower_rate_resumes() {
     // An absurd field learning rate makes the parameters overflow at once.
     let out = run_threads(2, &rd, &["--resume", "--set", "loss.lr=1e30"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("not resumed"),
+        "a changed learning rate must not block the resume: {stderr}"
+    );
+    assert!(
+        stderr.contains("training diverged at step 3")
+            || stderr.contains("training diverged at step 4"),
+        "it diverges right after the resumed step 3: {stderr}"
+    );
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(
         stderr.contains("training diverged at step") && stderr.contains("not finite"),
@@ -139,8 +148,14 @@ fn a_divergence_stops_cleanly_and_a_lower_rate_resumes() {
             .all(|l| l.weight.iter().all(|v| v.is_finite()))
     );
     // A lower rate goes on from the good checkpoint.
-    ok(run_threads(2, &rd, &["--resume", "--set", "loss.lr=1e-3"]));
-    assert_eq!(state(&rd, 6).step, 6);
+    let out = ok(run_threads(2, &rd, &["--resume", "--set", "loss.lr=1e-3"]));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("not resumed"));
+    let resumed = state(&rd, 6);
+    assert_eq!(resumed.step, 6);
+    assert!(
+        (resumed.coarse_adam[0].config.lr - 1e-3).abs() < 1e-9,
+        "the new rate is in force"
+    );
 }
 
 #[test]
@@ -174,7 +189,12 @@ fn cutting_the_pose_gradient_freezes_the_pose_net() {
 #[test]
 fn kill_9_during_training_then_resume_ends_equal() {
     let dir = temp_dir("train_kill9");
-    let extra = ["--set", "run.steps=10", "--set", "metrics.checkpoint_every=2"];
+    let extra = [
+        "--set",
+        "run.steps=10",
+        "--set",
+        "metrics.checkpoint_every=2",
+    ];
     let reference = dir.join("reference");
     let t0 = std::time::Instant::now();
     ok(run_threads(1, &reference, &extra));
@@ -184,7 +204,9 @@ fn kill_9_during_training_then_resume_ends_equal() {
     let mut killed_in_training = 0;
     for trial in 0..15 {
         let rd = dir.join(format!("trial{trial:02}"));
-        seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        seed = seed
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         let frac = (seed >> 33) as f64 / (1u64 << 31) as f64;
         let mut child = sanerf_run();
         child
@@ -210,16 +232,35 @@ fn kill_9_during_training_then_resume_ends_equal() {
             killed_in_training += 1;
         }
         for (p, _) in &before {
-            assert!(load_checkpoint(p).is_ok(), "trial {trial}: {} is not readable after the kill", p.display());
+            assert!(
+                load_checkpoint(p).is_ok(),
+                "trial {trial}: {} is not readable after the kill",
+                p.display()
+            );
         }
-        let resume: &[&str] = if rd.join("run.lock").exists() { &["--resume"] } else { &[] };
+        let resume: &[&str] = if rd.join("run.lock").exists() {
+            &["--resume"]
+        } else {
+            &[]
+        };
         let mut args: Vec<&str> = extra.to_vec();
         args.extend_from_slice(resume);
         ok(run_threads(1, &rd, &args));
         for (p, bytes) in &before {
-            assert_eq!(&std::fs::read(p).unwrap(), bytes, "trial {trial}: {} was rewritten", p.display());
+            assert_eq!(
+                &std::fs::read(p).unwrap(),
+                bytes,
+                "trial {trial}: {} was rewritten",
+                p.display()
+            );
         }
-        assert!(state(&rd, 10) == want, "trial {trial}: the resumed run ends differently");
+        assert!(
+            state(&rd, 10) == want,
+            "trial {trial}: the resumed run ends differently"
+        );
     }
-    assert!(killed_in_training >= 3, "only {killed_in_training} kills fell in training");
+    assert!(
+        killed_in_training >= 3,
+        "only {killed_in_training} kills fell in training"
+    );
 }

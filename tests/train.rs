@@ -264,3 +264,59 @@ fn kill_9_during_training_then_resume_ends_equal() {
         "only {killed_in_training} kills fell in training"
     );
 }
+
+/// `sanerf-export` writes the run's current poses (the pose net's, from the newest
+/// checkpoint): its TUM output reads back equal to the poses `load_run` computes, and
+/// `--aligned` records the Sim(3) beside the COLMAP model.
+#[test]
+fn export_writes_the_runs_current_poses() {
+    let dir = temp_dir("train_export");
+    let rd = dir.join("run");
+    ok(run_threads(2, &rd, &["--set", "run.steps=3"]));
+    let exe = env!("CARGO_BIN_EXE_sanerf-export");
+    let tum_path = dir.join("traj.tum");
+    let out = std::process::Command::new(exe)
+        .arg(&rd)
+        .args(["--format", "tum", "-o"])
+        .arg(&tum_path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got =
+        sanerf::formats::export::parse_tum(&std::fs::read_to_string(&tum_path).unwrap()).unwrap();
+    let run = sanerf::runner::load_run(&rd).unwrap();
+    let want: Vec<_> = sanerf::train::state::current_poses(&run.state.pose_net, &run.setup.setup)
+        .into_iter()
+        .flatten()
+        .collect();
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        let w = glam::DAffine3::from_cols_array(&w.to_cols_array().map(f64::from));
+        assert!(
+            g.translation.abs_diff_eq(w.translation, 1e-6),
+            "{g:?} vs {w:?}"
+        );
+        assert!(g.matrix3.abs_diff_eq(w.matrix3, 1e-6));
+    }
+    let colmap = dir.join("colmap");
+    let out = std::process::Command::new(exe)
+        .arg(&rd)
+        .args(["--format", "colmap", "--aligned", "-o"])
+        .arg(&colmap)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let align: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(colmap.join("alignment.json")).unwrap())
+            .unwrap();
+    assert!(align["sim3"]["scale"].as_f64().unwrap() > 0.0);
+    assert!(colmap.join("images.txt").exists() && colmap.join("cameras.txt").exists());
+}

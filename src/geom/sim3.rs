@@ -111,6 +111,48 @@ pub fn trajectory_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Option
     })
 }
 
+/// Relative pose error between consecutive cameras (index order), after the scale of
+/// [`trajectory_error`]'s alignment: for each pair `(i, i + 1)`, the error of the estimated
+/// relative motion against the reference's, `RPE_t = |dt_ref - s dt_est|` (in the reference's
+/// frame of camera `i`) and `RPE_R = angle(dR_ref^T dR_est)` in degrees.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RelativeError {
+    /// RMSE of the translation errors.
+    pub translation_rmse: f64,
+    /// Mean rotation error, degrees.
+    pub rotation_mean_deg: f64,
+}
+
+fn angle_deg(m: &DMat3) -> f64 {
+    ((m.x_axis.x + m.y_axis.y + m.z_axis.z - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+/// The [`RelativeError`] of `estimate` against `reference`; `None` when they cannot be
+/// aligned or have fewer than two poses.
+pub fn relative_pose_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Option<RelativeError> {
+    let te = trajectory_error(reference, estimate)?;
+    let s = te.alignment.scale;
+    let n = reference.len().min(estimate.len());
+    if n < 2 {
+        return None;
+    }
+    let (mut t2, mut r) = (0.0, 0.0);
+    for i in 0..n - 1 {
+        let rel = |p: &[DAffine3]| p[i].inverse() * p[i + 1];
+        let (a, b) = (rel(reference), rel(estimate));
+        t2 += (a.translation - s * b.translation).length_squared();
+        r += angle_deg(&(a.matrix3.transpose() * b.matrix3));
+    }
+    let m = (n - 1) as f64;
+    Some(RelativeError {
+        translation_rmse: (t2 / m).sqrt(),
+        rotation_mean_deg: r / m,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -148,5 +190,32 @@ mod tests {
         let p = vec![DVec3::ONE; 4];
         assert!(umeyama(&p, &p).is_none());
         assert!(umeyama(&p[..2], &p[..2]).is_none());
+    }
+
+    #[test]
+    fn relative_error_is_zero_under_a_similarity_and_sees_a_bad_step() {
+        let poses: Vec<DAffine3> = (0..6)
+            .map(|i| {
+                let a = f64::from(i) * 0.1;
+                DAffine3::from_rotation_translation(
+                    DQuat::from_euler(glam::EulerRot::XYZ, a, -0.5 * a, 0.2),
+                    DVec3::new(a.sin() * 2.0, a, 0.3 * a * a),
+                )
+            })
+            .collect();
+        let g = DAffine3::from_rotation_translation(DQuat::from_euler(glam::EulerRot::XYZ, 0.3, 1.0, -0.4), DVec3::new(1.0, 2.0, 3.0));
+        let s = 0.5;
+        // A similarity of the world: x' = s R x + t, camera rotations R' = R R_i.
+        let moved: Vec<DAffine3> = poses
+            .iter()
+            .map(|p| DAffine3::from_mat3_translation(g.matrix3 * p.matrix3, s * (g.matrix3 * p.translation) + g.translation))
+            .collect();
+        let e = relative_pose_error(&poses, &moved).unwrap_or_else(|| panic!("no error"));
+        assert!(e.translation_rmse < 1e-9 && e.rotation_mean_deg < 1e-5, "{e:?}");
+        let mut bad = moved.clone();
+        bad[3].matrix3 = bad[3].matrix3 * DMat3::from_rotation_z(0.1);
+        let e = relative_pose_error(&poses, &bad).unwrap_or_else(|| panic!("no error"));
+        // Two relative motions touch camera 3, each off by 0.1 rad.
+        assert!((e.rotation_mean_deg - 2.0 * 0.1f64.to_degrees() / 5.0).abs() < 1e-6, "{e:?}");
     }
 }

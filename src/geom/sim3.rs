@@ -203,19 +203,33 @@ mod tests {
                 )
             })
             .collect();
-        let g = DAffine3::from_rotation_translation(DQuat::from_euler(glam::EulerRot::XYZ, 0.3, 1.0, -0.4), DVec3::new(1.0, 2.0, 3.0));
+        let g = DAffine3::from_rotation_translation(
+            DQuat::from_euler(glam::EulerRot::XYZ, 0.3, 1.0, -0.4),
+            DVec3::new(1.0, 2.0, 3.0),
+        );
         let s = 0.5;
         // A similarity of the world: x' = s R x + t, camera rotations R' = R R_i.
         let moved: Vec<DAffine3> = poses
             .iter()
-            .map(|p| DAffine3::from_mat3_translation(g.matrix3 * p.matrix3, s * (g.matrix3 * p.translation) + g.translation))
+            .map(|p| {
+                DAffine3::from_mat3_translation(
+                    g.matrix3 * p.matrix3,
+                    s * (g.matrix3 * p.translation) + g.translation,
+                )
+            })
             .collect();
         let e = relative_pose_error(&poses, &moved).unwrap_or_else(|| panic!("no error"));
-        assert!(e.translation_rmse < 1e-9 && e.rotation_mean_deg < 1e-5, "{e:?}");
+        assert!(
+            e.translation_rmse < 1e-9 && e.rotation_mean_deg < 1e-5,
+            "{e:?}"
+        );
         let mut bad = moved.clone();
         bad[3].matrix3 = bad[3].matrix3 * DMat3::from_rotation_z(0.1);
         let e = relative_pose_error(&poses, &bad).unwrap_or_else(|| panic!("no error"));
         // Two relative motions touch camera 3, each off by 0.1 rad.
-        assert!((e.rotation_mean_deg - 2.0 * 0.1f64.to_degrees() / 5.0).abs() < 1e-6, "{e:?}");
+        assert!(
+            (e.rotation_mean_deg - 2.0 * 0.1f64.to_degrees() / 5.0).abs() < 1e-6,
+            "{e:?}"
+        );
     }
 }

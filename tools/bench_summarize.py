@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Medians of tools/bench/vs_torch.sh output: one row per (who, bench, threads).
+"""Medians of tools/bench_vs_torch.sh output: one row per (who, bench, threads).
 
 Usage: summarize.py LOG
 """

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs sanerf-bench and the PyTorch reference scripts alternately (A B A B ...) on the same
-# machine and prints their JSON lines, tagged, for tools/bench/summarize.py.
-# Usage: tools/bench/vs_torch.sh PYTHON BASELINES_DIR ROUNDS  (PYTHON has torch installed)
+# machine and prints their JSON lines, tagged, for tools/bench_summarize.py.
+# Usage: tools/bench_vs_torch.sh PYTHON BASELINES_DIR ROUNDS  (PYTHON has torch installed)
 set -euo pipefail
 py=${1:?python with torch}; base=${2:?shared/baselines}; rounds=${3:-2}
 bench=target/release/sanerf-bench

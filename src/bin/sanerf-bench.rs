@@ -378,12 +378,7 @@ fn bench_pose_net(
                 if train {
                     let d = out.map(|v| 2.0 * v);
                     let g = net.backward(&cache, &d);
-                    let grads: Vec<Vec<f32>> = g
-                        .weights
-                        .into_iter()
-                        .zip(g.biases)
-                        .flat_map(|(w, b)| [w, b])
-                        .collect();
+                    let grads = g.into_tensors();
                     for ((p, a), gr) in pose_net_params(net).into_iter().zip(&mut adam).zip(&grads)
                     {
                         a.step(p, gr);

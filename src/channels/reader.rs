@@ -121,6 +121,19 @@ pub struct Scan {
     pub damage: Option<String>,
 }
 
+fn owned(msg: mcap::Message<'_>) -> OwnedMessage {
+    OwnedMessage {
+        topic: msg.channel.topic.clone(),
+        schema: msg
+            .channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.clone())
+            .unwrap_or_default(),
+        data: msg.data.into_owned(),
+    }
+}
+
 /// Scans the bytes of a stage file front to back, stopping at the first StageEnd or damaged record.
 pub fn scan(bytes: &[u8]) -> Scan {
     let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
@@ -147,16 +160,7 @@ pub fn scan(bytes: &[u8]) -> Scan {
             }
             break;
         }
-        out.messages.push(OwnedMessage {
-            topic: msg.channel.topic.clone(),
-            schema: msg
-                .channel
-                .schema
-                .as_ref()
-                .map(|s| s.name.clone())
-                .unwrap_or_default(),
-            data: msg.data.into_owned(),
-        });
+        out.messages.push(owned(msg));
     }
     out
 }
@@ -198,16 +202,7 @@ pub fn scan_marks(bytes: &[u8]) -> Scan {
             continue;
         }
         seen += 1;
-        kept.push(OwnedMessage {
-            topic: msg.channel.topic.clone(),
-            schema: msg
-                .channel
-                .schema
-                .as_ref()
-                .map(|s| s.name.clone())
-                .unwrap_or_default(),
-            data: msg.data.into_owned(),
-        });
+        kept.push(owned(msg));
     }
     out
 }

@@ -224,7 +224,7 @@ mod tests {
             "{e:?}"
         );
         let mut bad = moved.clone();
-        bad[3].matrix3 = bad[3].matrix3 * DMat3::from_rotation_z(0.1);
+        bad[3].matrix3 *= DMat3::from_rotation_z(0.1);
         let e = relative_pose_error(&poses, &bad).unwrap_or_else(|| panic!("no error"));
         // Two relative motions touch camera 3, each off by 0.1 rad.
         assert!(

@@ -45,6 +45,18 @@ pub struct PoseNetGrad {
     pub input: Vec<f32>,
 }
 
+impl PoseNetGrad {
+    /// The parameters' gradients as flat tensors, each layer's weight then bias (the order of
+    /// `train::state::pose_net_params`).
+    pub fn into_tensors(self) -> Vec<Vec<f32>> {
+        self.weights
+            .into_iter()
+            .zip(self.biases)
+            .flat_map(|(w, b)| [w, b])
+            .collect()
+    }
+}
+
 /// SplitMix64, for seeded initialisation.
 fn splitmix(state: &mut u64) -> u64 {
     *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);

@@ -7,7 +7,6 @@ use std::time::Instant;
 
 use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
-use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
 use super::pose_net::PredictedPoses;
@@ -17,12 +16,12 @@ use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::Scalar;
-use crate::geom::pose::rays_backward;
 use crate::nn::adam::AdamConfig;
 use crate::nn::field::FieldKind;
 use crate::render::batch::render_backward;
 use crate::train::loss::{LossTerms, LossWeights, sanerf_loss};
 use crate::train::state::pose_net_params;
+use crate::train::step::pose_output_grad;
 
 /// Config of `[loss]`.
 #[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -142,27 +141,14 @@ fn loss_system(
     let state = &trainer.0;
     let g = render_backward(fields(state), &b.rays, &renders.0, &grads);
     // Back to world rays, then to each non-anchor view's relative pose.
-    let mut d_o: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
-    let mut d_d: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
-    let mut d_cam: [Vec<Vec3>; 2] = [Vec::new(), Vec::new()];
-    for (k, view) in b.view.iter().enumerate() {
-        if *view == 0 {
-            continue;
-        }
-        let (go, gd) = setup
-            .setup
-            .space
-            .unwarp_grad(b.world[k], g.d_origin[k], g.d_direction[k]);
-        let v = usize::from(*view) - 1;
-        d_o[v].push(go);
-        d_d[v].push(gd);
-        d_cam[v].push(b.d_cam[k]);
-    }
-    let mut d_out = [0.0f32; 12];
-    for v in 0..2 {
-        let p = rays_backward(&poses.anchor, poses.rel[v], &d_cam[v], &d_o[v], &d_d[v]);
-        d_out[6 * v..6 * v + 6].copy_from_slice(&p.to_array());
-    }
+    let mut d_out = pose_output_grad(
+        &setup.setup.space,
+        b,
+        &g.d_origin,
+        &g.d_direction,
+        &poses.anchor,
+        &poses.rel,
+    );
     if step.0.is_multiple_of(50) {
         log::debug!(
             "step {}: dL/d(pose outputs) {d_out:?}, rel {:?}",
@@ -174,12 +160,7 @@ fn loss_system(
         d_out = [0.0; 12];
     }
     let pg = state.pose_net.backward(&poses.cache, &d_out);
-    let pose_grads: Vec<Vec<f32>> = pg
-        .weights
-        .into_iter()
-        .zip(pg.biases)
-        .flat_map(|(w, b)| [w, b])
-        .collect();
+    let pose_grads = pg.into_tensors();
     if !pose_grads.iter().all(|t| finite(t)) || !finite(&d_out) {
         return Err(diverged("the pose-net gradient"));
     }

@@ -234,12 +234,7 @@ mod tests {
                 err += (out[k] - target[k]).powi(2);
             }
             let g = net.backward(&cache, &d);
-            let grads: Vec<Vec<f32>> = g
-                .weights
-                .into_iter()
-                .zip(g.biases)
-                .flat_map(|(w, b)| [w, b])
-                .collect();
+            let grads = g.into_tensors();
             for ((p, a), gr) in pose_net_params(&mut net)
                 .into_iter()
                 .zip(&mut adam)

@@ -133,6 +133,95 @@ fn bad_inputs_fail_cleanly() {
             args: args(p("nr", &good_scene, "height = -4"), &[]),
         },
         Case {
+            name: "negative field learning rate",
+            names: "loss.lr".into(),
+            args: args(p("c0", &good_scene, "\n[loss]\nlr = -1.0"), &[]),
+        },
+        Case {
+            name: "zero pose-net learning rate",
+            names: "pose_net.lr".into(),
+            args: args(p("c1", &good_scene, "\n[pose_net]\nlr = 0.0"), &[]),
+        },
+        Case {
+            name: "no rays per image",
+            names: "ray_batch.rays_per_image".into(),
+            args: args(
+                p("c2", &good_scene, "\n[ray_batch]\nrays_per_image = 0"),
+                &[],
+            ),
+        },
+        Case {
+            name: "too few coarse samples",
+            names: "render.coarse_samples".into(),
+            args: args(p("c3", &good_scene, "\n[render]\ncoarse_samples = 2"), &[]),
+        },
+        Case {
+            name: "inverted scene box",
+            names: "render.box_max".into(),
+            args: args(
+                p(
+                    "c4",
+                    &good_scene,
+                    "\n[render]\nbox_min = [1.0, 1.0, 1.0]\nbox_max = [0.0, 0.0, 0.0]",
+                ),
+                &[],
+            ),
+        },
+        Case {
+            name: "huge hash table",
+            names: "render.hash".into(),
+            args: args(
+                p(
+                    "c5",
+                    &good_scene,
+                    "\n[render.hash]\nlevels = 16\nlog2_table = 30\nbase_resolution = 16\nmax_resolution = 2048",
+                ),
+                &[],
+            ),
+        },
+        Case {
+            name: "zero time budget",
+            names: "run.max_minutes".into(),
+            args: args(good.display().to_string(), &["--set", "run.max_minutes=0"]),
+        },
+        Case {
+            name: "unknown field kind",
+            names: "voxels".into(),
+            args: args(p("c7", &good_scene, "\n[render]\nfield = \"voxels\""), &[]),
+        },
+        Case {
+            name: "string for a number",
+            names: "alpha".into(),
+            args: args(p("c8", &good_scene, "\n[loss]\nalpha = \"one\""), &[]),
+        },
+        Case {
+            name: "misspelt render key",
+            names: "fine_sampels".into(),
+            args: args(p("c9", &good_scene, "\n[render]\nfine_sampels = 3"), &[]),
+        },
+        Case {
+            name: "unknown section",
+            names: "trainer".into(),
+            args: args(p("c10", &good_scene, "\n[trainer]\nsteps = 3"), &[]),
+        },
+        Case {
+            name: "metric far before near",
+            names: "ray_batch.far".into(),
+            args: args(
+                p(
+                    "c11",
+                    &good_scene,
+                    "\n[ray_batch]\nndc = false\nnear = 2.0\nfar = 1.0",
+                ),
+                &[],
+            ),
+        },
+        Case {
+            name: "zero decay rate",
+            names: "loss.decay_rate".into(),
+            args: args(p("c12", &good_scene, "\n[loss]\ndecay_rate = 0.0"), &[]),
+        },
+        Case {
             name: "unknown --set key",
             names: "ingest.nope".into(),
             args: args(good.display().to_string(), &["--set", "ingest.nope=1"]),

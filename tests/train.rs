@@ -320,3 +320,46 @@ fn export_writes_the_runs_current_poses() {
     assert!(align["sim3"]["scale"].as_f64().unwrap() > 0.0);
     assert!(colmap.join("images.txt").exists() && colmap.join("cameras.txt").exists());
 }
+
+/// A damaged newest checkpoint is skipped with a warning naming it; the resume goes on from
+/// the older one and still ends equal to an uninterrupted run.
+#[test]
+fn a_damaged_checkpoint_falls_back_to_the_previous_one() {
+    let dir = temp_dir("train_bad_ckpt");
+    let whole = dir.join("whole");
+    ok(run_threads(1, &whole, &["--set", "run.steps=6"]));
+    let rd = dir.join("run");
+    ok(run_threads(
+        1,
+        &rd,
+        &[
+            "--set",
+            "run.steps=4",
+            "--set",
+            "metrics.checkpoint_every=2",
+        ],
+    ));
+    let newest = rd.join("ckpt/step_000004.mcap");
+    let bytes = std::fs::read(&newest).unwrap();
+    std::fs::write(&newest, &bytes[..bytes.len() / 2]).unwrap();
+    let out = ok(run_threads(
+        1,
+        &rd,
+        &[
+            "--resume",
+            "--set",
+            "run.steps=6",
+            "--set",
+            "metrics.checkpoint_every=2",
+        ],
+    ));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("step_000004.mcap"),
+        "the damaged checkpoint is named: {stderr}"
+    );
+    assert!(
+        state(&rd, 6) == state(&whole, 6),
+        "the fallback resume ends differently"
+    );
+}

@@ -236,3 +236,34 @@ fn shared_scenes_epipolar_accuracy() {
         "median epipolar distance above 1 px: {failures:?}"
     );
 }
+
+/// The generated scene's images agree with its poses: SIFT matches between its views satisfy
+/// the epipolar geometry of the written poses and intrinsics to well under a pixel, and every
+/// view is covered. This checks the generator (and its conventions) that training tests use.
+#[test]
+fn generated_scene_matches_satisfy_its_exact_epipolar_geometry() {
+    let dir = std::env::temp_dir().join(format!("sanerf-synth-{}", std::process::id()));
+    let scene = sanerf::synth::Scene::new(sanerf::synth::SceneSpec::default());
+    scene.write(&dir).unwrap();
+    let out = ingest_scene(&dir);
+    assert_eq!(out.images.0.len(), 8);
+    let sift =
+        sift_triplets::sift_triplets(&out.images, &SiftTripletsConfig::default(), &|| {}).unwrap();
+    let (median, count) = epipolar_median(&out, &sift.pairs, &sift.features);
+    eprintln!("generated scene: {count} verified matches, median symmetric epipolar distance {median:.3} px");
+    assert!(count > 100, "only {count} verified matches");
+    assert!(
+        median < 0.5,
+        "median symmetric epipolar distance {median:.3} px"
+    );
+    let frame = select_reference_frame(
+        8,
+        &sift.pairs,
+        &sift.triplets,
+        &duplicates(&out.images),
+        &ReferenceFrameConfig::default(),
+    )
+    .unwrap();
+    assert!(frame.0.uncovered.is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}

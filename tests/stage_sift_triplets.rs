@@ -250,7 +250,9 @@ fn generated_scene_matches_satisfy_its_exact_epipolar_geometry() {
     let sift =
         sift_triplets::sift_triplets(&out.images, &SiftTripletsConfig::default(), &|| {}).unwrap();
     let (median, count) = epipolar_median(&out, &sift.pairs, &sift.features);
-    eprintln!("generated scene: {count} verified matches, median symmetric epipolar distance {median:.3} px");
+    eprintln!(
+        "generated scene: {count} verified matches, median symmetric epipolar distance {median:.3} px"
+    );
     assert!(count > 100, "only {count} verified matches");
     assert!(
         median < 0.5,

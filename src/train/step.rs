@@ -46,85 +46,112 @@ mod tests {
     use crate::geom::pose::compose;
     use crate::nn::field::{Field, FieldConfig};
     use crate::nn::hash_grid::HashGridConfig;
-    use crate::render::batch::{Fields, Sampling, render, render_backward};
+    use crate::render::batch::{Fields, RayGrad, RayRender, Sampling, render, render_backward};
     use crate::rng::SplitMix64;
     use crate::synth::{Scene, SceneSpec};
     use crate::train::loss::{LossWeights, sanerf_loss};
     use crate::train::rays::{ImageF32, View, draw_batch};
+
+    /// A small generated triplet (32x24), its camera in NDC, and a non-trivial hash field.
+    struct Fixture {
+        images: Vec<ImageF32>,
+        cam: Pinhole,
+        space: Space,
+        field: Field,
+    }
+
+    const SAMPLING: Sampling = Sampling {
+        coarse: 24,
+        fine: 0,
+        near: 0.0,
+        far: 1.0,
+        perturb: true,
+    };
+
+    impl Fixture {
+        fn new() -> Self {
+            let (w, h) = (32usize, 24usize);
+            let scene = Scene::new(SceneSpec {
+                views: 3,
+                width: w as u32,
+                height: h as u32,
+                ..SceneSpec::default()
+            });
+            let images = (0..3)
+                .map(|i| ImageF32::from_rgb8(w, h, &scene.image(i)))
+                .collect();
+            let cam = Pinhole::centred(scene.focal, w as u32, h as u32);
+            let space = Space::Ndc {
+                fx: cam.fx as f32,
+                fy: cam.fy as f32,
+                width: w as f32,
+                height: h as f32,
+                near: 1.0,
+            };
+            let mut cfg = FieldConfig::hashgrid();
+            cfg.hidden = 16;
+            cfg.hash = HashGridConfig {
+                levels: 4,
+                log2_table: 12,
+                base_resolution: 4,
+                max_resolution: 32,
+            };
+            let mut rng = SplitMix64::new(5);
+            let mut field = Field::new(cfg, &mut || rng.unit());
+            if let Some(g) = &mut field.grid {
+                // A non-trivial field.
+                let mut r = SplitMix64::new(9);
+                g.table.iter_mut().for_each(|v| *v = r.unit() - 0.5);
+            }
+            Self {
+                images,
+                cam,
+                space,
+                field,
+            }
+        }
+
+        fn fields(&self) -> Fields<'_> {
+            Fields {
+                coarse: &self.field,
+                fine: &self.field,
+                shared: true,
+            }
+        }
+
+        /// The loss of a fixed batch (seeded pixels, two correspondences) at the three poses.
+        fn loss_at(&self, poses: &[Affine3A; 3]) -> (f32, RayBatch, Vec<RayRender>, Vec<RayGrad>) {
+            let corr = [
+                [[10.0, 8.0], [12.5, 8.2], [9.1, 11.0]],
+                [[20.0, 14.0], [21.0, 13.5], [18.2, 15.1]],
+            ];
+            let views = [0, 1, 2].map(|k| View {
+                image: &self.images[k],
+                camera: &self.cam,
+                pose: poses[k],
+            });
+            let batch = draw_batch(views, &corr, 12, 2, &self.space, &mut SplitMix64::new(3));
+            let renders = render(self.fields(), &batch.rays, SAMPLING, 7);
+            let w = LossWeights {
+                alpha: 1.0,
+                beta: 1.0,
+            };
+            let (terms, grads) = sanerf_loss(&renders, &batch.target, &batch.keypoints, w);
+            (terms.total, batch, renders, grads)
+        }
+    }
 
     /// The end-to-end check: the loss's gradient with respect to each camera parameter (a
     /// pose-net output: Euler angles and translation) through rays, NDC, rendering and both
     /// loss terms, against central differences of the whole forward pass.
     #[test]
     fn loss_gradient_reaches_the_pose_parameters() {
-        let scene = Scene::new(SceneSpec {
-            views: 3,
-            width: 32,
-            height: 24,
-            ..SceneSpec::default()
-        });
-        let images: Vec<ImageF32> = (0..3)
-            .map(|i| ImageF32::from_rgb8(32, 24, &scene.image(i)))
-            .collect();
-        let cam = Pinhole::centred(scene.focal, 32, 24);
-        let space = Space::Ndc {
-            fx: cam.fx as f32,
-            fy: cam.fy as f32,
-            width: 32.0,
-            height: 24.0,
-            near: 1.0,
-        };
-        let mut cfg = FieldConfig::hashgrid();
-        cfg.hidden = 16;
-        cfg.hash = HashGridConfig {
-            levels: 4,
-            log2_table: 12,
-            base_resolution: 4,
-            max_resolution: 32,
-        };
-        let mut rng = SplitMix64::new(5);
-        let mut field = Field::new(cfg, &mut || rng.unit());
-        if let Some(g) = &mut field.grid {
-            // A smooth, non-trivial field.
-            let mut r = SplitMix64::new(9);
-            g.table.iter_mut().for_each(|v| *v = r.unit() - 0.5);
-        }
-        let fields = Fields {
-            coarse: &field,
-            fine: &field,
-            shared: true,
-        };
-        let s = Sampling {
-            coarse: 24,
-            fine: 0,
-            near: 0.0,
-            far: 1.0,
-            perturb: true,
-        };
+        let fx = Fixture::new();
+        let (space, fields) = (&fx.space, fx.fields());
         let anchor = Affine3A::IDENTITY;
-        let corr = vec![
-            [[10.0, 8.0], [12.5, 8.2], [9.1, 11.0]],
-            [[20.0, 14.0], [21.0, 13.5], [18.2, 15.1]],
-        ];
         let loss_of = |rel: &[Pose6; 2]| {
             let poses = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
-            let views = [0, 1, 2].map(|k| View {
-                image: &images[k],
-                camera: &cam,
-                pose: poses[k],
-            });
-            let batch = draw_batch(views, &corr, 12, 2, &space, &mut SplitMix64::new(3));
-            let renders = render(fields, &batch.rays, s, 7);
-            let (terms, grads) = sanerf_loss(
-                &renders,
-                &batch.target,
-                &batch.keypoints,
-                LossWeights {
-                    alpha: 1.0,
-                    beta: 1.0,
-                },
-            );
-            (terms.total, batch, renders, grads)
+            fx.loss_at(&poses)
         };
         let rel = [
             Pose6 {
@@ -138,7 +165,7 @@ mod tests {
         ];
         let (_, batch, renders, grads) = loss_of(&rel);
         let g = render_backward(fields, &batch.rays, &renders, &grads);
-        let an = pose_output_grad(&space, &batch, &g.d_origin, &g.d_direction, &anchor, &rel);
+        let an = pose_output_grad(space, &batch, &g.d_origin, &g.d_direction, &anchor, &rel);
         assert!(
             an.iter().any(|v| v.abs() > 1e-3),
             "no pose gradient: {an:?}"
@@ -158,5 +185,59 @@ mod tests {
                 ["tx", "ty", "tz", "rx", "ry", "rz"][k % 6]
             );
         }
+    }
+
+    /// The end-to-end check from a pose-net weight: the loss's gradient with respect to weights
+    /// of the first and the last convolution, through the pose net, the composition onto the
+    /// anchor, rays, NDC, rendering and both loss terms, against central differences of the
+    /// whole forward pass.
+    #[test]
+    fn loss_gradient_reaches_the_pose_net_weights() {
+        use crate::nn::pose_net::{Init, PoseNet};
+        use crate::train::state::predict;
+        let fx = Fixture::new();
+        let (images, space, fields) = (&fx.images, &fx.space, fx.fields());
+        let mut net = PoseNet::with_init(3, Init::He);
+        // A larger output scale than the paper's 0.01, so that a weight's effect on the loss
+        // stands well above f32 rounding.
+        net.scale = 0.5;
+        let anchor = Affine3A::IDENTITY;
+        let loss_of = |net: &PoseNet| {
+            let (rel, cache) = predict(net, images, [0, 1, 2]);
+            let poses = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
+            let (loss, batch, renders, grads) = fx.loss_at(&poses);
+            (loss, batch, renders, grads, rel, cache)
+        };
+        let (_, batch, renders, grads, rel, cache) = loss_of(&net);
+        let g = render_backward(fields, &batch.rays, &renders, &grads);
+        let d_out = pose_output_grad(space, &batch, &g.d_origin, &g.d_direction, &anchor, &rel);
+        let pg = net.backward(&cache, &d_out);
+        let last = net.layers.len() - 1;
+        // In each checked layer, the two weights with the largest gradient, and one more.
+        let mut picks = Vec::new();
+        for layer in [last, 0] {
+            let g = &pg.weights[layer];
+            let mut order: Vec<usize> = (0..g.len()).collect();
+            order.sort_by(|a, b| g[*b].abs().total_cmp(&g[*a].abs()));
+            picks.extend([order[0], order[1], order[g.len() / 7]].map(|i| (layer, i)));
+        }
+        let mut checked = 0;
+        for (layer, idx) in picks {
+            let an = f64::from(pg.weights[layer][idx]);
+            let step = if layer == 0 { 5e-4f32 } else { 1e-2 };
+            let bump = |sign: f32| {
+                let mut n = net.clone();
+                n.layers[layer].weight[idx] += sign * step;
+                f64::from(loss_of(&n).0)
+            };
+            let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(step));
+            eprintln!("layer {layer} weight {idx}: analytic {an:.6} finite difference {fd:.6}");
+            assert!(
+                (fd - an).abs() < 0.03 * an.abs().max(fd.abs()) + 1e-4,
+                "layer {layer} weight {idx}: analytic {an} vs finite difference {fd}"
+            );
+            checked += usize::from(an.abs() > 1e-3);
+        }
+        assert!(checked >= 4, "too few weights with a gradient to check");
     }
 }

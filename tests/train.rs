@@ -19,14 +19,19 @@ fn smoke() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")
 }
 
-fn run_threads(threads: usize, run_dir: &Path, extra: &[&str]) -> Output {
+/// `sanerf-run` on the smoke pipeline into `run_dir`, with `threads` rayon threads.
+fn smoke_command(threads: usize, run_dir: &Path, extra: &[&str]) -> std::process::Command {
     let mut c = sanerf_run();
     c.env("RAYON_NUM_THREADS", threads.to_string())
         .arg(smoke())
         .arg("--run-dir")
         .arg(run_dir)
         .args(extra);
-    c.output().unwrap()
+    c
+}
+
+fn run_threads(threads: usize, run_dir: &Path, extra: &[&str]) -> Output {
+    smoke_command(threads, run_dir, extra).output().unwrap()
 }
 
 fn ok(out: Output) -> Output {
@@ -208,14 +213,7 @@ fn kill_9_during_training_then_resume_ends_equal() {
             .wrapping_mul(6_364_136_223_846_793_005)
             .wrapping_add(1_442_695_040_888_963_407);
         let frac = (seed >> 33) as f64 / (1u64 << 31) as f64;
-        let mut child = sanerf_run();
-        child
-            .env("RAYON_NUM_THREADS", "1")
-            .arg(smoke())
-            .arg("--run-dir")
-            .arg(&rd)
-            .args(extra);
-        let mut child = child.spawn().unwrap();
+        let mut child = smoke_command(1, &rd, &extra).spawn().unwrap();
         std::thread::sleep(full.mul_f64(frac * 1.1));
         let _ = child.kill();
         let _ = child.wait();
@@ -275,17 +273,12 @@ fn export_writes_the_runs_current_poses() {
     ok(run_threads(2, &rd, &["--set", "run.steps=3"]));
     let exe = env!("CARGO_BIN_EXE_sanerf-export");
     let tum_path = dir.join("traj.tum");
-    let out = std::process::Command::new(exe)
+    ok(std::process::Command::new(exe)
         .arg(&rd)
         .args(["--format", "tum", "-o"])
         .arg(&tum_path)
         .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .unwrap());
     let got =
         sanerf::formats::export::parse_tum(&std::fs::read_to_string(&tum_path).unwrap()).unwrap();
     let run = sanerf::runner::load_run(&rd).unwrap();
@@ -303,17 +296,12 @@ fn export_writes_the_runs_current_poses() {
         assert!(g.matrix3.abs_diff_eq(w.matrix3, 1e-6));
     }
     let colmap = dir.join("colmap");
-    let out = std::process::Command::new(exe)
+    ok(std::process::Command::new(exe)
         .arg(&rd)
         .args(["--format", "colmap", "--aligned", "-o"])
         .arg(&colmap)
         .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .unwrap());
     let align: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(colmap.join("alignment.json")).unwrap())
             .unwrap();

@@ -136,38 +136,19 @@ fn owned(msg: mcap::Message<'_>) -> OwnedMessage {
 
 /// Scans the bytes of a stage file front to back, stopping at the first StageEnd or damaged record.
 pub fn scan(bytes: &[u8]) -> Scan {
-    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
-    let mut out = Scan::default();
-    let stream = match mcap::MessageStream::new_with_options(bytes, options) {
-        Ok(s) => s,
-        Err(e) => {
-            out.damage = Some(e.to_string());
-            return out;
-        }
-    };
-    for item in stream {
-        let msg = match item {
-            Ok(m) => m,
-            Err(e) => {
-                out.damage = Some(e.to_string());
-                break;
-            }
-        };
-        if msg.channel.topic == STAGE_END_TOPIC {
-            match StageEnd::decode(msg.data.as_ref()) {
-                Ok(end) => out.end = Some(end),
-                Err(e) => out.damage = Some(format!("bad StageEnd: {e}")),
-            }
-            break;
-        }
-        out.messages.push(owned(msg));
-    }
-    out
+    scan_until(bytes, true)
 }
 
 /// Scans a training segment, which carries a StageEnd mark at every checkpoint: the messages
 /// up to the last mark whose count matches, with that mark (`end` is `None` without one).
 pub fn scan_marks(bytes: &[u8]) -> Scan {
+    scan_until(bytes, false)
+}
+
+/// The scan of [`scan`] (`first`: stop at the first StageEnd, and without one keep every
+/// message read) and of [`scan_marks`] (keep the messages up to the last StageEnd whose count
+/// matches the messages before it).
+fn scan_until(bytes: &[u8], first: bool) -> Scan {
     let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
     let mut out = Scan::default();
     let stream = match mcap::MessageStream::new_with_options(bytes, options) {
@@ -186,23 +167,28 @@ pub fn scan_marks(bytes: &[u8]) -> Scan {
                 break;
             }
         };
-        if msg.channel.topic == STAGE_END_TOPIC {
-            match StageEnd::decode(msg.data.as_ref()) {
-                Ok(end) if end.message_count == seen => {
-                    out.messages.append(&mut kept);
-                    out.end = Some(end);
-                }
-                Ok(_) => {}
-                Err(e) => {
-                    out.damage = Some(format!("bad StageEnd: {e}"));
+        seen += 1;
+        if msg.channel.topic != STAGE_END_TOPIC {
+            kept.push(owned(msg));
+            continue;
+        }
+        match StageEnd::decode(msg.data.as_ref()) {
+            Ok(end) if first || end.message_count == seen - 1 => {
+                out.messages.append(&mut kept);
+                out.end = Some(end);
+                if first {
                     break;
                 }
             }
-            seen += 1;
-            continue;
+            Ok(_) => {}
+            Err(e) => {
+                out.damage = Some(format!("bad StageEnd: {e}"));
+                break;
+            }
         }
-        seen += 1;
-        kept.push(owned(msg));
+    }
+    if first && out.end.is_none() {
+        out.messages.append(&mut kept);
     }
     out
 }

@@ -179,37 +179,12 @@ impl McapLog {
             w.count
         );
         w.write(STAGE_SECS_TOPIC, &Scalar { step, value: secs })?;
-        let end = StageEnd {
-            stage: w.stage.name().to_owned(),
-            message_count: w.count,
-            checkpoint: checkpoint.to_owned(),
-            config_hash: w.config_hash.clone(),
-            step,
-        };
-        w.write(STAGE_END_TOPIC, &end)?;
-        let name = if step == 0 {
-            format!("sanerf.stage_end.{}", w.stage.name())
-        } else {
-            format!("sanerf.stage_end.{}@{step}", w.stage.name())
-        };
-        let meta = BTreeMap::from([
-            ("message_count".to_owned(), end.message_count.to_string()),
-            ("config_hash".to_owned(), end.config_hash.clone()),
-            ("checkpoint".to_owned(), end.checkpoint.clone()),
-        ]);
-        w.metadata(&name, meta)?;
+        w.mark(checkpoint, step)?;
         let path = w.path.clone();
         let mcap_err = |source| LogError::Mcap {
             path: path.clone(),
             source,
         };
-        w.writer.flush().map_err(mcap_err)?;
-        if let Some(file) = &w.sync {
-            file.sync_data().map_err(|source| LogError::Io {
-                path: path.clone(),
-                source,
-            })?;
-        }
         w.writer.finish().map_err(mcap_err)?;
         let stage = w.stage;
         match w.writer.into_inner() {
@@ -276,10 +251,13 @@ impl StageWriter {
             ("config_hash".to_owned(), end.config_hash.clone()),
             ("checkpoint".to_owned(), end.checkpoint.clone()),
         ]);
-        self.metadata(
-            &format!("sanerf.stage_end.{}@{step}", self.stage.name()),
-            meta,
-        )?;
+        // Step 0 (a Preprocess stage) is named without a step.
+        let name = if step == 0 {
+            format!("sanerf.stage_end.{}", self.stage.name())
+        } else {
+            format!("sanerf.stage_end.{}@{step}", self.stage.name())
+        };
+        self.metadata(&name, meta)?;
         let path = self.path.clone();
         self.writer.flush().map_err(|source| LogError::Mcap {
             path: path.clone(),

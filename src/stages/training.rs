@@ -4,7 +4,6 @@
 
 use bevy_ecs::prelude::Resource;
 use bevy_ecs::world::World;
-use glam::Affine3A;
 
 use super::ingest::{Images, Intrinsics, Split};
 use super::reference_frame::ReferenceFrame;
@@ -224,9 +223,4 @@ pub fn insert(
         step: state_step,
     });
     Ok(())
-}
-
-/// The pose of frame `k` as a world_from_camera affine map, when it has one.
-pub fn affine_of(poses: &[Option<Affine3A>], k: usize) -> Option<Affine3A> {
-    poses.get(k).copied().flatten()
 }

@@ -3,7 +3,7 @@
 //! input of a triplet, its two relative poses composed onto the anchor's (gradient cut), and
 //! every camera's current pose.
 
-use glam::{Affine3A, Vec3};
+use glam::Affine3A;
 use serde::{Deserialize, Serialize};
 
 use super::rays::{ImageF32, Space};
@@ -185,14 +185,10 @@ pub fn current_poses(net: &PoseNet, setup: &Setup) -> Vec<Option<Affine3A>> {
     poses
 }
 
-/// A camera centre, for trajectories.
-pub fn centre(pose: &Affine3A) -> Vec3 {
-    pose.translation.into()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glam::Vec3;
 
     /// The pose net with Adam fits one triplet's target poses: the optimiser wiring
     /// (tensor order, gradients, steps) works, and how fast the outputs can move.

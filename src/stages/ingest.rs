@@ -265,6 +265,9 @@ pub fn ingest(
             progress();
             Ok((bytes, d))
         })
+        .collect::<Vec<Result<_, IngestError>>>()
+        // The first bad file in scene order, whichever thread found its error first.
+        .into_iter()
         .collect::<Result<_, IngestError>>()?;
 
     let (first_w, first_h) = decoded.first().map_or((1, 1), |(_, d)| d.rgb.dimensions());

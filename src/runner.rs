@@ -68,6 +68,14 @@ pub enum RunError {
         /// Why.
         source: ReadError,
     },
+    /// A finished run's stage file cannot be read (by `load_run`).
+    #[error("cannot load stage `{stage}` of the run: {source}")]
+    Load {
+        /// The stage.
+        stage: Stage,
+        /// Why.
+        source: ReadError,
+    },
     /// A stage failed.
     #[error("stage `{stage}`: {source}")]
     Stage {
@@ -289,6 +297,12 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
         path: path.to_owned(),
         why,
     };
+    if !cfg.is_file() {
+        return Err(bad(
+            run_dir,
+            format!("is not a run folder (it has no {RESOLVED_CONFIG})"),
+        ));
+    }
     let text = std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, e.to_string()))?;
     let pipeline = Pipeline::from_toml(&text, &cfg, &[]).map_err(|e| bad(&cfg, e.to_string()))?;
     let meta = RunMetadata {
@@ -300,15 +314,18 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
     let mut world = build_world(&pipeline, log, RunPlan::default());
     for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
         let path = run_dir.join(stage.file_name());
-        restore(&mut world, stage, &path, None)
-            .map_err(|source| RunError::Restore { stage, source })?;
+        let hash = meta.stage_hashes.get(&stage).map(String::as_str);
+        restore(&mut world, stage, &path, hash)
+            .map_err(|source| RunError::Load { stage, source })?;
     }
     let ingest_path = run_dir.join(Stage::Ingest.file_name());
-    let record =
-        read_stage_file(&ingest_path, Stage::Ingest, None).map_err(|source| RunError::Restore {
+    let ingest_hash = meta.stage_hashes.get(&Stage::Ingest).map(String::as_str);
+    let record = read_stage_file(&ingest_path, Stage::Ingest, ingest_hash).map_err(|source| {
+        RunError::Load {
             stage: Stage::Ingest,
             source,
-        })?;
+        }
+    })?;
     let names = ingest::restore(&record, &ingest_path)
         .map_err(|source| RunError::Stage {
             stage: Stage::Ingest,

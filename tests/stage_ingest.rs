@@ -181,10 +181,10 @@ fn plain_folder_needs_intrinsics_and_takes_them_from_config() {
 
 #[test]
 fn exif_orientation_and_focal_are_applied() {
-    // A 4x2 JPEG with EXIF orientation 6 (rotate 90° clockwise) and a 35 mm focal of 36 mm.
+    // A 16x8 JPEG with EXIF orientation 6 (rotate 90° clockwise) and a 35 mm focal of 36 mm.
     let dir = temp_dir("exif");
-    let img = image::RgbImage::from_fn(4, 2, |x, _| {
-        if x < 2 {
+    let img = image::RgbImage::from_fn(16, 8, |x, _| {
+        if x < 8 {
             image::Rgb([250, 0, 0])
         } else {
             image::Rgb([0, 0, 250])
@@ -210,7 +210,10 @@ fn exif_orientation_and_focal_are_applied() {
     file.extend(u16::try_from(app1.len() + 2).unwrap().to_be_bytes());
     file.extend(&app1);
     file.extend(&jpeg[2..]);
-    std::fs::write(dir.join("a.jpg"), file).unwrap();
+    // Three copies: a scene needs a triplet.
+    for name in ["a.jpg", "b.jpg", "c.jpg"] {
+        std::fs::write(dir.join(name), &file).unwrap();
+    }
     let cfg = IngestConfig {
         intrinsics: ingest::IntrinsicsSource::Exif,
         ..config(&dir)
@@ -219,7 +222,7 @@ fn exif_orientation_and_focal_are_applied() {
     let im = &out.images.0[0];
     assert_eq!(
         (im.width, im.height),
-        (2, 4),
+        (8, 16),
         "orientation 6 swaps the axes"
     );
     // Rotated clockwise: the red left half is now on top.
@@ -230,7 +233,7 @@ fn exif_orientation_and_focal_are_applied() {
     );
     // 36 mm on 36 mm film: the focal length equals the long side.
     assert!(
-        (out.intrinsics.0[0].fx - 4.0).abs() < 1e-9,
+        (out.intrinsics.0[0].fx - 16.0).abs() < 1e-9,
         "{:?}",
         out.intrinsics.0[0]
     );

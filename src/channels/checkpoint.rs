@@ -39,6 +39,20 @@ pub fn write_checkpoint(
     metadata: BTreeMap<String, String>,
 ) -> Result<(), LogError> {
     let tmp = PathBuf::from(format!("{}.tmp", path.display()));
+    let written = write_then_rename(path, &tmp, tensors, metadata);
+    if written.is_err() {
+        // A full disk gets its space back, and no partial file is left behind.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
+fn write_then_rename(
+    path: &Path,
+    tmp: &Path,
+    tensors: &[Tensor],
+    metadata: BTreeMap<String, String>,
+) -> Result<(), LogError> {
     let io = |p: &Path| {
         let p = p.to_owned();
         move |source| LogError::Io { path: p, source }
@@ -46,10 +60,10 @@ pub fn write_checkpoint(
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
-    let file = File::create(&tmp).map_err(io(&tmp))?;
-    let sync = file.try_clone().map_err(io(&tmp))?;
+    let file = super::disk::create(tmp).map_err(io(tmp))?;
+    let sync = file.file().try_clone().map_err(io(tmp))?;
     let mcap_err = |source| LogError::Mcap {
-        path: tmp.clone(),
+        path: tmp.to_owned(),
         source,
     };
     let mut w = mcap::WriteOptions::new()
@@ -75,8 +89,8 @@ pub fn write_checkpoint(
     }
     w.finish().map_err(mcap_err)?;
     drop(w);
-    sync.sync_all().map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))?;
+    sync.sync_all().map_err(io(tmp))?;
+    std::fs::rename(tmp, path).map_err(io(path))?;
     if let Some(dir) = path.parent()
         && let Ok(d) = File::open(dir)
     {

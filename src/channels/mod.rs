@@ -6,6 +6,7 @@
 //! checks it against the embedded descriptors.
 
 mod checkpoint;
+pub mod disk;
 mod reader;
 mod writer;
 

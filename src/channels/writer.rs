@@ -127,8 +127,8 @@ impl McapLog {
                     path: path.clone(),
                     source,
                 };
-                let file = File::create(&path).map_err(io)?;
-                let sync = file.try_clone().map_err(io)?;
+                let file = super::disk::create(&path).map_err(io)?;
+                let sync = file.file().try_clone().map_err(io)?;
                 (path, Sink::File(BufWriter::new(file)), Some(sync))
             }
             LogTarget::Memory => (
@@ -349,7 +349,7 @@ pub fn wall_clock_ns() -> u64 {
 }
 
 enum Sink {
-    File(BufWriter<File>),
+    File(BufWriter<super::disk::DiskFile>),
     Memory(Cursor<Vec<u8>>),
 }
 

@@ -34,15 +34,21 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
             "no COLMAP model (cameras.bin or cameras.txt) in sparse/0, sparse or the folder",
         ));
     };
-    let (cameras, mut list) = if dir.join("cameras.bin").is_file() {
+    let binary = dir.join("cameras.bin").is_file();
+    let (cameras_file, images_file) = if binary {
+        (dir.join("cameras.bin"), dir.join("images.bin"))
+    } else {
+        (dir.join("cameras.txt"), dir.join("images.txt"))
+    };
+    let (cameras, mut list) = if binary {
         (
-            read_cameras_bin(&dir.join("cameras.bin"))?,
-            read_images_bin(&dir.join("images.bin"))?,
+            read_cameras_bin(&cameras_file)?,
+            read_images_bin(&images_file)?,
         )
     } else {
         (
-            read_cameras_txt(&dir.join("cameras.txt"))?,
-            read_images_txt(&dir.join("images.txt"))?,
+            read_cameras_txt(&cameras_file)?,
+            read_images_txt(&images_file)?,
         )
     };
     list.sort_by(|a, b| a.name.cmp(&b.name));
@@ -50,10 +56,12 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
         .map(|img| {
             let Some(cam) = cameras.get(&img.camera_id) else {
                 return Err(FormatError::invalid(
-                    &dir,
+                    &images_file,
                     format!(
-                        "image {} uses camera {}, which cameras has not",
-                        img.name, img.camera_id
+                        "image {} uses camera {}, which {} does not define",
+                        img.name,
+                        img.camera_id,
+                        cameras_file.display()
                     ),
                 ));
             };
@@ -76,28 +84,16 @@ const MODELS: &[(&str, i32, usize)] = &[
 ];
 
 /// Intrinsics of a COLMAP camera model from its parameters.
-fn pinhole(
-    model: &str,
-    width: u32,
-    height: u32,
-    p: &[f64],
-    path: &Path,
-) -> Result<Pinhole, FormatError> {
+fn pinhole(model: &str, width: u32, height: u32, p: &[f64]) -> Result<Pinhole, String> {
     let Some(&(_, _, n)) = MODELS.iter().find(|m| m.0 == model) else {
-        return Err(FormatError::invalid(
-            path,
-            format!(
-                "camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV are)"
-            ),
+        return Err(format!(
+            "camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV are)"
         ));
     };
     if p.len() != n {
-        return Err(FormatError::invalid(
-            path,
-            format!(
-                "camera model {model} takes {n} parameters, found {}",
-                p.len()
-            ),
+        return Err(format!(
+            "camera model {model} takes {n} parameters, found {}",
+            p.len()
         ));
     }
     let (fx, fy, cx, cy, distortion) = match model {
@@ -109,9 +105,8 @@ fn pinhole(
     };
     let finite = p.iter().all(|v| v.is_finite());
     if !(finite && fx > 0.0 && fy > 0.0 && width > 0 && height > 0) {
-        return Err(FormatError::invalid(
-            path,
-            format!("camera {model} {width}x{height} has invalid parameters {p:?}"),
+        return Err(format!(
+            "camera {model} {width}x{height} has invalid parameters {p:?}"
         ));
     }
     Ok(Pinhole {
@@ -142,7 +137,7 @@ fn read_cameras_txt(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> 
             .map(|v| v.parse())
             .collect::<Result<_, _>>()
             .map_err(|_| bad("bad parameter"))?;
-        let cam = pinhole(model, w, h, &params, path).map_err(|e| bad(&e.to_string()))?;
+        let cam = pinhole(model, w, h, &params).map_err(|e| bad(&e))?;
         cameras.insert(id, cam);
     }
     Ok(cameras)
@@ -263,7 +258,9 @@ fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, Pinhole>, FormatError> 
         let h =
             u32::try_from(b.u64()?).map_err(|_| FormatError::invalid(path, "height too large"))?;
         let params: Vec<f64> = (0..n).map(|_| b.f64()).collect::<Result<_, _>>()?;
-        cameras.insert(id, pinhole(model, w, h, &params, path)?);
+        let cam = pinhole(model, w, h, &params)
+            .map_err(|why| FormatError::invalid(path, format!("camera {id}: {why}")))?;
+        cameras.insert(id, cam);
     }
     Ok(cameras)
 }

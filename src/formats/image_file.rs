@@ -9,6 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use super::FormatError;
 
+/// The most pixels an image may declare (a 200-megapixel photo decodes to 600 MB of RGB).
+pub const MAX_PIXELS: u64 = 200_000_000;
+
 /// How an alpha channel becomes RGB.
 #[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
@@ -57,6 +60,16 @@ pub fn decode(bytes: &[u8], path: &Path, alpha: AlphaMode) -> Result<Decoded, Fo
         ));
     }
     let mut decoder = reader.into_decoder().map_err(bad)?;
+    let (w, h) = decoder.dimensions();
+    if u64::from(w) * u64::from(h) > MAX_PIXELS {
+        return Err(FormatError::invalid(
+            path,
+            format!(
+                "the header declares {w}x{h} pixels, over the limit of {} megapixels",
+                MAX_PIXELS / 1_000_000
+            ),
+        ));
+    }
     let orientation = decoder.orientation().map_err(bad)?;
     let exif = decoder.exif_metadata().ok().flatten();
     let mut img = DynamicImage::from_decoder(decoder).map_err(bad)?;

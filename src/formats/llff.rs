@@ -39,6 +39,8 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
                 [r[5], r[6], r[7], r[8]],
                 [r[10], r[11], r[12], r[13]],
             ];
+            super::rotation_check(&rows)
+                .map_err(|why| FormatError::invalid(&npy_path, format!("row {i}: {why}")))?;
             let (hwf_w, hwf_f) = (r[9], r[14]);
             if hwf_w <= 0.0 || hwf_f <= 0.0 {
                 return Err(FormatError::invalid(

@@ -242,5 +242,29 @@ fn rows_3x4(value: Option<&serde_json::Value>, key: &str) -> Result<[[f64; 4]; 3
                 .ok_or_else(|| format!("{key}[{r}][{c}] is not a number"))?;
         }
     }
+    rotation_check(&rows).map_err(|why| format!("`{key}`: {why}"))?;
     Ok(rows)
+}
+
+/// Whether the 3x3 part of `rows` is a rotation (orthonormal within 1e-3, determinant +1),
+/// so that a scaled or sheared pose is refused rather than read as a wrong camera.
+pub(crate) fn rotation_check(rows: &[[f64; 4]; 3]) -> Result<(), String> {
+    let m = glam::DMat3::from_cols_array_2d(&[
+        [rows[0][0], rows[1][0], rows[2][0]],
+        [rows[0][1], rows[1][1], rows[2][1]],
+        [rows[0][2], rows[1][2], rows[2][2]],
+    ]);
+    let defect = (m.transpose() * m - glam::DMat3::IDENTITY)
+        .to_cols_array()
+        .iter()
+        .fold(0.0f64, |a, v| a.max(v.abs()));
+    if defect > 1e-3 {
+        return Err(format!(
+            "the rotation is not orthonormal (|R^T R - I| = {defect:.3}); scaled or sheared poses are not supported"
+        ));
+    }
+    if m.determinant() < 0.0 {
+        return Err("the rotation is a reflection (determinant -1)".into());
+    }
+    Ok(())
 }

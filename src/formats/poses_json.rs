@@ -37,7 +37,7 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
             }
             let (fx, fy) = (num("fx")?, num("fy")?);
             if fx <= 0.0 || fy <= 0.0 {
-                return Err(bad(format!("focal lengths {fx}, {fy} must be > 0")));
+                return Err(bad(format!("`fx` and `fy` must be > 0, got {fx} and {fy}")));
             }
             let k = |key: &str| {
                 f.get("distortion")

@@ -247,6 +247,12 @@ pub struct IngestOutput {
     pub manifest: ImageManifest,
 }
 
+/// The fewest images a scene can have: one triplet.
+pub const MIN_IMAGES: usize = 3;
+
+/// The shortest side an image may have (SIFT finds nothing in fewer pixels).
+pub const MIN_SIDE: u32 = 8;
+
 /// Reads and validates the scene. `progress` is called once per decoded image.
 ///
 /// # Errors
@@ -256,6 +262,16 @@ pub fn ingest(
     progress: &(dyn Fn() + Sync),
 ) -> Result<IngestOutput, IngestError> {
     let scene = read_scene(&cfg.path, cfg.format, cfg.images_dir.as_deref())?;
+    if scene.frames.len() < MIN_IMAGES {
+        return Err(FormatError::invalid(
+            &cfg.path,
+            format!(
+                "the scene has {} image(s); SaNeRF needs at least {MIN_IMAGES} (one triplet)",
+                scene.frames.len()
+            ),
+        )
+        .into());
+    }
     let decoded: Vec<(Vec<u8>, crate::formats::image_file::Decoded)> = scene
         .frames
         .par_iter()
@@ -287,6 +303,13 @@ pub fn ingest(
     let split = Split::every(decoded.len(), cfg.test_every);
     for (i, (frame, (bytes, d))) in scene.frames.iter().zip(&decoded).enumerate() {
         let (w, h) = d.rgb.dimensions();
+        if w.min(h) < MIN_SIDE {
+            return Err(FormatError::invalid(
+                &frame.path,
+                format!("the image is {w}x{h} pixels; each side needs at least {MIN_SIDE}"),
+            )
+            .into());
+        }
         if !resizing && !cfg.allow_mixed_sizes && (w, h) != (first_w, first_h) {
             return Err(IngestError::MixedSizes {
                 path: frame.path.clone(),

@@ -188,11 +188,43 @@ fn cutting_the_pose_gradient_freezes_the_pose_net() {
     );
 }
 
-/// `kill -9` at seeded moments of a run that trains, then `--resume`: every checkpoint
-/// written before the kill is still readable and unchanged, and the resumed run ends with
-/// exactly the parameters of an uninterrupted one (1 thread).
+/// Every finished file of a run folder with its bytes: the complete preprocess stage
+/// files and the checkpoints.
+fn finished_files(rd: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
+        let p = rd.join(stage.file_name());
+        if read_stage_file(&p, stage, None).is_ok() {
+            out.push((p.clone(), std::fs::read(&p).unwrap()));
+        }
+    }
+    if let Ok(d) = std::fs::read_dir(rd.join("ckpt")) {
+        for p in d.filter_map(Result::ok).map(|e| e.path()) {
+            if p.extension().is_some_and(|x| x == "mcap") {
+                assert!(
+                    load_checkpoint(&p).is_ok(),
+                    "{} is under its final name but does not load",
+                    p.display()
+                );
+                out.push((p.clone(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The kill soak: `kill -9` at seeded moments across every stage, training included,
+/// and again during the resumes (one to three kills per run), then a last resume. After
+/// every kill, each file that had been finished before it is still there, byte for byte;
+/// every run ends with exactly the parameters of an uninterrupted one (1 thread). CI
+/// makes 15 kills; `SANERF_SOAK_KILLS=100` (tools/kill_soak.sh) makes the long soak.
 #[test]
 fn kill_9_during_training_then_resume_ends_equal() {
+    let kills: usize = std::env::var("SANERF_SOAK_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(15);
     let dir = temp_dir("train_kill9");
     let extra = [
         "--set",
@@ -205,50 +237,61 @@ fn kill_9_during_training_then_resume_ends_equal() {
     ok(run_threads(1, &reference, &extra));
     let full = t0.elapsed();
     let want = state(&reference, 10);
+    // The smoke arguments, with --resume once the run folder exists.
+    let args_for = |rd: &Path| -> Vec<&str> {
+        let mut args: Vec<&str> = extra.to_vec();
+        if rd.join("run.lock").exists() {
+            args.push("--resume");
+        }
+        args
+    };
     let mut seed = 0x5eed_u64;
-    let mut killed_in_training = 0;
-    for trial in 0..15 {
-        let rd = dir.join(format!("trial{trial:02}"));
+    let mut next = || {
         seed = seed
             .wrapping_mul(6_364_136_223_846_793_005)
             .wrapping_add(1_442_695_040_888_963_407);
-        let frac = (seed >> 33) as f64 / (1u64 << 31) as f64;
-        let mut child = smoke_command(1, &rd, &extra).spawn().unwrap();
-        std::thread::sleep(full.mul_f64(frac * 1.1));
-        let _ = child.kill();
-        let _ = child.wait();
-        let before: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(rd.join("ckpt"))
-            .map(|d| {
-                d.filter_map(Result::ok)
-                    .map(|e| e.path())
-                    .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-                    .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
-                    .collect()
-            })
-            .unwrap_or_default();
-        if !before.is_empty() {
-            killed_in_training += 1;
+        (seed >> 33) as f64 / (1u64 << 31) as f64
+    };
+    // Kills that found: no checkpoint yet, some checkpoints, every checkpoint.
+    let (mut before_training, mut in_training, mut after) = (0, 0, 0);
+    let mut done = 0;
+    let mut trial = 0;
+    while done < kills {
+        let rd = dir.join(format!("trial{trial:03}"));
+        let rounds = 1 + (next() * 3.0) as usize;
+        for _ in 0..rounds.min(kills - done) {
+            let mut child = smoke_command(1, &rd, &args_for(&rd)).spawn().unwrap();
+            std::thread::sleep(full.mul_f64(next() * 1.1));
+            let before = finished_files(&rd);
+            let _ = child.kill();
+            let _ = child.wait();
+            done += 1;
+            let kept = finished_files(&rd);
+            for (p, bytes) in &before {
+                let now = kept.iter().find(|(q, _)| q == p);
+                assert!(
+                    now.is_some_and(|(_, b)| b == bytes),
+                    "trial {trial}: finished {} was lost or rewritten by the kill",
+                    p.display()
+                );
+            }
+            match kept
+                .iter()
+                .filter(|(p, _)| p.starts_with(rd.join("ckpt")))
+                .count()
+            {
+                0 => before_training += 1,
+                5 => after += 1,
+                _ => in_training += 1,
+            }
         }
-        for (p, _) in &before {
-            assert!(
-                load_checkpoint(p).is_ok(),
-                "trial {trial}: {} is not readable after the kill",
-                p.display()
-            );
-        }
-        let resume: &[&str] = if rd.join("run.lock").exists() {
-            &["--resume"]
-        } else {
-            &[]
-        };
-        let mut args: Vec<&str> = extra.to_vec();
-        args.extend_from_slice(resume);
-        ok(run_threads(1, &rd, &args));
+        let before = finished_files(&rd);
+        ok(run_threads(1, &rd, &args_for(&rd)));
         for (p, bytes) in &before {
             assert_eq!(
                 &std::fs::read(p).unwrap(),
                 bytes,
-                "trial {trial}: {} was rewritten",
+                "trial {trial}: {} was rewritten by the resume",
                 p.display()
             );
         }
@@ -256,10 +299,15 @@ fn kill_9_during_training_then_resume_ends_equal() {
             state(&rd, 10) == want,
             "trial {trial}: the resumed run ends differently"
         );
+        trial += 1;
     }
+    eprintln!(
+        "kill soak: {done} kills in {trial} runs survived: {before_training} before any checkpoint, \
+         {in_training} between checkpoints, {after} after the last"
+    );
     assert!(
-        killed_in_training >= 3,
-        "only {killed_in_training} kills fell in training"
+        in_training >= 3,
+        "only {in_training} kills fell in training"
     );
 }
 

@@ -110,6 +110,48 @@ pub fn progress_bar(name: &str, len: Option<u64>) -> ProgressBar {
     bar
 }
 
+/// The main of a tool that reads a run: parses `A` from the command line (on `--help`,
+/// `--version` or a usage error, prints clap's text and exits 0 or 2), runs `work`, and on
+/// an error prints it on one line and exits 1.
+pub fn tool_main<A: clap::Parser, T>(
+    work: impl FnOnce(&A) -> anyhow::Result<T>,
+    done: impl FnOnce(&A, T),
+) -> std::process::ExitCode {
+    let args = match A::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return std::process::ExitCode::from(code);
+        }
+    };
+    match work(&args) {
+        Ok(out) => {
+            done(&args, out);
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {}", error_chain(e.as_ref()));
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+/// An error and its causes, leaving out a cause whose text the message already holds
+/// (this crate's errors often print their source in their own message).
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !out.contains(&text) {
+            out = format!("{out}: {text}");
+        }
+        cause = c.source();
+    }
+    out
+}
+
 /// Runs `pipeline` as `opts` asks.
 ///
 /// # Errors

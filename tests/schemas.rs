@@ -145,6 +145,8 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         "/metrics/test_ssim",
         "/metrics/ate",
         "/metrics/rot_err_deg",
+        "/metrics/rpe_t",
+        "/metrics/rpe_rot_deg",
     ] {
         w.write(
             topic,
@@ -168,6 +170,18 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         ..Default::default()
     };
     w.write("/metrics/poses", &poses).unwrap();
+    // sanerf-render's file.
+    w.write("/render/path/poses", &poses).unwrap();
+    let frame = foxglove::messages::RawImage {
+        width: 1,
+        height: 1,
+        encoding: "rgb8".into(),
+        step: 3,
+        data: vec![1, 2, 3].into(),
+        ..Default::default()
+    };
+    w.write("/render/cam00/image", &frame).unwrap();
+    w.write("/render/path/image", &frame).unwrap();
     log.end(w, "", 0).unwrap();
     let bytes = log.memory_file(Stage::Ingest).unwrap();
 
@@ -198,7 +212,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         let dynamic = DynamicMessage::decode(desc, msg.data.as_ref()).unwrap();
         let field = |name: &str| dynamic.get_field_by_name(name).map(|v| v.into_owned());
         match msg.channel.topic.as_str() {
-            "/ingest/cam00/image" => {
+            "/ingest/cam00/image" | "/render/cam00/image" | "/render/path/image" => {
                 assert_eq!(field("encoding"), Some(Value::String("rgb8".into())));
             }
             "/ingest/cam00/calibration" => assert_eq!(field("width"), Some(Value::U32(2))),
@@ -250,7 +264,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(23)));
+                assert_eq!(field("message_count"), Some(Value::U64(28)));
             }
             "/pose_net/tf" | "/metrics/aligned_tf" => {
                 let Some(Value::List(t)) = field("transforms") else {
@@ -263,7 +277,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
                 field("rotation_error_deg"),
                 Some(Value::List(vec![Value::F64(1.0), Value::F64(2.0)]))
             ),
-            "/metrics/poses" => {
+            "/metrics/poses" | "/render/path/poses" => {
                 let Some(Value::List(p)) = field("poses") else {
                     panic!("no poses")
                 };
@@ -276,7 +290,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         }
         checked += 1;
     }
-    assert_eq!(checked, 24);
+    assert_eq!(checked, 29);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

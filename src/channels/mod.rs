@@ -175,6 +175,14 @@ pub const ALL: &[ChannelSpec] = &[
         schema: "sanerf.Scalar",
     },
     ChannelSpec {
+        topic: "/metrics/rpe_t",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: "/metrics/rpe_rot_deg",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
         topic: "/metrics/cameras",
         schema: "sanerf.CameraErrors",
     },
@@ -185,6 +193,18 @@ pub const ALL: &[ChannelSpec] = &[
     ChannelSpec {
         topic: "/metrics/aligned_tf",
         schema: "foxglove.FrameTransforms",
+    },
+    ChannelSpec {
+        topic: "/render/camNN/image",
+        schema: "foxglove.RawImage",
+    },
+    ChannelSpec {
+        topic: "/render/path/image",
+        schema: "foxglove.RawImage",
+    },
+    ChannelSpec {
+        topic: "/render/path/poses",
+        schema: "foxglove.PosesInFrame",
     },
 ];
 

@@ -11,6 +11,7 @@
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
 pub mod euler;
+pub mod path;
 pub mod pose;
 pub mod rays;
 pub mod sim3;

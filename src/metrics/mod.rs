@@ -31,6 +31,19 @@ impl ImageF {
             data: data.iter().map(|&v| f64::from(v) / 255.0).collect(),
         }
     }
+
+    /// An RGB image from `f32` colours, one per pixel, row-major.
+    pub fn from_rgb(width: usize, height: usize, rgb: &[glam::Vec3]) -> Self {
+        Self {
+            width,
+            height,
+            channels: 3,
+            data: rgb
+                .iter()
+                .flat_map(|c| c.to_array().map(f64::from))
+                .collect(),
+        }
+    }
 }
 
 /// Window radius of [`ssim`]: `int(3.5 * sigma + 0.5)` as scikit-image truncates the Gaussian.

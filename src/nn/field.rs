@@ -367,6 +367,37 @@ impl Field {
     }
 }
 
+/// The tests' small hash-grid field: 4 levels of 2^12 entries, 16 hidden units.
+#[cfg(test)]
+pub(crate) fn small_hash_config() -> FieldConfig {
+    let mut cfg = FieldConfig::hashgrid();
+    cfg.hidden = 16;
+    cfg.hash = crate::nn::hash_grid::HashGridConfig {
+        levels: 4,
+        log2_table: 12,
+        base_resolution: 4,
+        max_resolution: 32,
+    };
+    cfg
+}
+
+/// A small hash-grid field for tests (4 levels of 2^12 entries, 16 hidden units), its
+/// weights from `SplitMix64(init_seed)` and its table uniform in `±table_scale / 2` from
+/// `SplitMix64(table_seed)`, so that it renders a non-trivial image.
+#[cfg(test)]
+pub(crate) fn small_hash_field(init_seed: u64, table_seed: u64, table_scale: f32) -> Field {
+    use crate::rng::SplitMix64;
+    let mut rng = SplitMix64::new(init_seed);
+    let mut field = Field::new(small_hash_config(), &mut || rng.unit());
+    if let Some(g) = &mut field.grid {
+        let mut r = SplitMix64::new(table_seed);
+        g.table
+            .iter_mut()
+            .for_each(|v| *v = table_scale * (r.unit() - 0.5));
+    }
+    field
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -355,19 +355,10 @@ pub fn render_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::field::FieldConfig;
-    use crate::nn::hash_grid::HashGridConfig;
     use crate::nn::test_values;
 
     fn field(seed: u32) -> Field {
-        let mut cfg = FieldConfig::hashgrid();
-        cfg.hidden = 16;
-        cfg.hash = HashGridConfig {
-            levels: 4,
-            log2_table: 12,
-            base_resolution: 4,
-            max_resolution: 32,
-        };
+        let cfg = crate::nn::field::small_hash_config();
         let mut v = test_values(seed, 1 << 16).into_iter().cycle();
         let mut f = Field::new(cfg, &mut || v.next().unwrap_or(0.0) * 0.5 + 0.5);
         if let Some(g) = &mut f.grid {

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use bevy_ecs::prelude::{IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
-use glam::{Affine3A, DAffine3, DVec3, Vec3};
+use glam::{Affine3A, DAffine3, DVec3};
 use serde::{Deserialize, Serialize};
 
 use super::ingest::ReferencePoses;
@@ -25,7 +25,7 @@ use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
 use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
-use crate::geom::sim3::trajectory_error;
+use crate::geom::sim3::{relative_pose_error, trajectory_error};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
 use crate::train::state::{TrainState, current_poses};
@@ -67,6 +67,10 @@ pub struct Metrics {
     pub ate: Option<f64>,
     /// Mean rotation error after alignment, degrees.
     pub rot_err_deg: Option<f64>,
+    /// Relative pose error of consecutive cameras: translation RMSE (reference units).
+    pub rpe_t: Option<f64>,
+    /// Relative pose error: mean rotation error, degrees.
+    pub rpe_rot_deg: Option<f64>,
     /// The extent of the reference camera path (max distance between two centres).
     pub path_extent: Option<f64>,
 }
@@ -136,19 +140,9 @@ fn daffine(a: &Affine3A) -> DAffine3 {
     DAffine3::from_cols_array(&a.to_cols_array().map(f64::from))
 }
 
-fn image_of(rgb: &[Vec3], w: usize, h: usize) -> ImageF {
-    ImageF {
-        width: w,
-        height: h,
-        channels: 3,
-        data: rgb
-            .iter()
-            .flat_map(|c| c.to_array().map(f64::from))
-            .collect(),
-    }
-}
-
-fn poses_in_frame(poses: &[Option<Affine3A>]) -> foxglove::messages::PosesInFrame {
+/// `poses` as foxglove.PosesInFrame in the reference camera's frame (identity where a
+/// camera has none), in camera-index order.
+pub fn poses_in_frame(poses: &[Option<Affine3A>]) -> foxglove::messages::PosesInFrame {
     foxglove::messages::PosesInFrame {
         timestamp: None,
         frame_id: "reference".into(),
@@ -233,6 +227,10 @@ pub fn evaluate(
                 te.rotation_error_deg.iter().sum::<f64>()
                     / te.rotation_error_deg.len().max(1) as f64,
             );
+            if let Some(rpe) = relative_pose_error(&r, &e) {
+                m.rpe_t = Some(rpe.translation_rmse);
+                m.rpe_rot_deg = Some(rpe.rotation_mean_deg);
+            }
             let centres: Vec<DVec3> = r.iter().map(|p| p.translation).collect();
             m.path_extent = Some(
                 centres
@@ -268,8 +266,8 @@ pub fn evaluate(
             let cam = &s.cameras[k];
             let rgb = render_view(fields(state), cam, &pose, &s.space, sampling);
             let (w, h) = (s.images[k].width, s.images[k].height);
-            let pred = image_of(&rgb, w, h);
-            let truth = image_of(&s.images[k].rgb, w, h);
+            let pred = ImageF::from_rgb(w, h, &rgb);
+            let truth = ImageF::from_rgb(w, h, &s.images[k].rgb);
             p_sum += psnr(&pred.data, &truth.data);
             s_sum += ssim(&pred, &truth);
             n += 1;
@@ -325,6 +323,8 @@ fn metrics_system(
             ("/metrics/test_ssim", m.test_ssim),
             ("/metrics/ate", m.ate),
             ("/metrics/rot_err_deg", m.rot_err_deg),
+            ("/metrics/rpe_t", m.rpe_t),
+            ("/metrics/rpe_rot_deg", m.rpe_rot_deg),
         ] {
             if let Some(v) = v {
                 w.write(topic, &scalar(v))?;

@@ -154,13 +154,7 @@ pub fn build_setup(
         .collect();
     let c = &cams.0[r];
     let space = if ndc {
-        Space::Ndc {
-            fx: c.fx as f32,
-            fy: c.fy as f32,
-            width: c.width as f32,
-            height: c.height as f32,
-            near,
-        }
+        Space::ndc(c, near)
     } else {
         Space::Metric
     };

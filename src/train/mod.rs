@@ -5,5 +5,6 @@
 pub mod eval;
 pub mod loss;
 pub mod rays;
+pub mod refine;
 pub mod state;
 pub mod step;

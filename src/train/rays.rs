@@ -73,6 +73,17 @@ pub enum Space {
 }
 
 impl Space {
+    /// NDC of `camera` (the reference camera) with its near plane at `near`.
+    pub fn ndc(camera: &Pinhole, near: f32) -> Self {
+        Self::Ndc {
+            fx: camera.fx as f32,
+            fy: camera.fy as f32,
+            width: camera.width as f32,
+            height: camera.height as f32,
+            near,
+        }
+    }
+
     /// The ray to render.
     pub fn warp(&self, r: Ray) -> Ray {
         match *self {

@@ -44,8 +44,7 @@ mod tests {
     use super::*;
     use crate::geom::Pinhole;
     use crate::geom::pose::compose;
-    use crate::nn::field::{Field, FieldConfig};
-    use crate::nn::hash_grid::HashGridConfig;
+    use crate::nn::field::Field;
     use crate::render::batch::{Fields, RayGrad, RayRender, Sampling, render, render_backward};
     use crate::rng::SplitMix64;
     use crate::synth::{Scene, SceneSpec};
@@ -81,28 +80,8 @@ mod tests {
                 .map(|i| ImageF32::from_rgb8(w, h, &scene.image(i)))
                 .collect();
             let cam = Pinhole::centred(scene.focal, w as u32, h as u32);
-            let space = Space::Ndc {
-                fx: cam.fx as f32,
-                fy: cam.fy as f32,
-                width: w as f32,
-                height: h as f32,
-                near: 1.0,
-            };
-            let mut cfg = FieldConfig::hashgrid();
-            cfg.hidden = 16;
-            cfg.hash = HashGridConfig {
-                levels: 4,
-                log2_table: 12,
-                base_resolution: 4,
-                max_resolution: 32,
-            };
-            let mut rng = SplitMix64::new(5);
-            let mut field = Field::new(cfg, &mut || rng.unit());
-            if let Some(g) = &mut field.grid {
-                // A non-trivial field.
-                let mut r = SplitMix64::new(9);
-                g.table.iter_mut().for_each(|v| *v = r.unit() - 0.5);
-            }
+            let space = Space::ndc(&cam, 1.0);
+            let field = crate::nn::field::small_hash_field(5, 9, 1.0);
             Self {
                 images,
                 cam,

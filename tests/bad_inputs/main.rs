@@ -15,7 +15,7 @@ mod scenes;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{Synthetic, pipeline, run_ok, sanerf_run, temp_dir};
+use common::{Synthetic, pipeline, run_ok, sanerf_run, snapshot, temp_dir};
 
 /// One bad input.
 pub struct Case {
@@ -48,21 +48,6 @@ impl Case {
             command,
         }
     }
-}
-
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let p = entry.unwrap().path();
-        if p.is_dir() {
-            out.extend(snapshot(&p));
-        } else {
-            out.push((p.clone(), std::fs::read(&p).unwrap()));
-        }
-    }
-    out.sort();
-    out
 }
 
 /// A temporary folder with a good scene and an earlier, good run whose files must

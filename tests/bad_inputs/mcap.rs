@@ -5,24 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use super::common::sanerf_run;
+use super::common::smoke;
 use super::{Case, Fixture};
-
-fn smoke(run_dir: &Path, extra: &[&str]) {
-    let out = sanerf_run()
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml"))
-        .arg("--run-dir")
-        .arg(run_dir)
-        .args(["--set", "run.steps=3"])
-        .args(extra)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
@@ -41,7 +25,7 @@ fn copy_dir(from: &Path, to: &Path) {
 fn damaged_run_folders_fail_cleanly() {
     let fx = Fixture::new("bad_mcap");
     let good = fx.dir.join("good_run");
-    smoke(&good, &[]);
+    smoke(&good, &["--set", "run.steps=3"]);
     // The same scene at another resolution: every stage file has another hash.
     let other = fx.dir.join("other_run");
     smoke(

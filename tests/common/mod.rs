@@ -269,3 +269,35 @@ pub fn pipeline(dir: &Path, scene: &Path, extra: &str) -> PathBuf {
     std::fs::write(&path, text).unwrap();
     path
 }
+
+/// `sanerf-run` on the smoke pipeline into `run_dir` with `extra` arguments; fails the
+/// test, with its stderr, unless the run succeeds.
+pub fn smoke(run_dir: &Path, extra: &[&str]) {
+    let out = sanerf_run()
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml"))
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Every file under `dir` with its bytes, sorted by path.
+pub fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_dir() {
+            out.extend(snapshot(&p));
+        } else {
+            out.push((p.clone(), std::fs::read(&p).unwrap()));
+        }
+    }
+    out.sort();
+    out
+}

@@ -1,0 +1,373 @@
+//! `sanerf-eval RUN [--reference PATH] [--refine ITERS] [--json]`: compares a run's poses
+//! (the newest checkpoint's pose net) and test-view renders with reference poses, and
+//! prints a table, or JSON.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context as _, bail};
+use clap::Parser;
+use glam::{Affine3A, DAffine3, DVec3};
+use sanerf::formats::export::parse_tum;
+use sanerf::formats::{SceneFormat, read_scene};
+use sanerf::geom::sim3::{relative_pose_error, trajectory_error};
+use sanerf::metrics::{ImageF, psnr, ssim};
+use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
+use sanerf::stages::ingest::ReferencePoses;
+use sanerf::stages::render::fields;
+use sanerf::train::eval::render_view;
+use sanerf::train::refine::{RefineConfig, refine_pose};
+use sanerf::train::state::current_poses;
+
+/// Evaluates a run against reference poses.
+///
+/// Pose errors follow DESIGN.md §4: the estimated camera centres are aligned to the
+/// reference by a Umeyama Sim(3) over every matched camera; ATE is the RMSE (and mean) of
+/// the aligned centres' distances, rotation errors are angles after the alignment's
+/// rotation, RPE compares consecutive cameras' relative motions. Test views are rendered
+/// at their pose-net poses and compared with their images (PSNR, SSIM); with --refine,
+/// each test pose is then refined against the frozen field (BARF's protocol) and a second
+/// row reports the refined poses. Nothing is written into the run folder.
+#[derive(Parser, Debug)]
+#[command(version)]
+struct Args {
+    /// The run folder (runs/<id>).
+    run: PathBuf,
+    /// Reference poses: a scene folder (poses.json, transforms.json, poses_bounds.npy or a
+    /// COLMAP model, matched to the run's images by file name), one of those files, or a
+    /// TUM trajectory (matched by camera index). Default: the scene's own reference poses.
+    #[arg(long)]
+    reference: Option<PathBuf>,
+    /// Test-time refinement: Adam iterations per test view (0: none).
+    #[arg(long, default_value_t = 0)]
+    refine: usize,
+    /// Random pixels per refinement iteration.
+    #[arg(long, default_value_t = 512)]
+    refine_rays: usize,
+    /// Learning rate of the refinement (translation and Euler angles).
+    #[arg(long, default_value_t = 1e-3)]
+    refine_lr: f32,
+    /// Skip rendering the test views (pose errors only).
+    #[arg(long)]
+    no_render: bool,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    tool_main(eval, |args: &Args, report: Report| {
+        let text = if args.json {
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        } else {
+            table(&report)
+        };
+        #[expect(clippy::print_stdout, reason = "the report is the program's output")]
+        {
+            println!("{text}");
+        }
+    })
+}
+
+/// One set of poses, evaluated.
+#[derive(serde::Serialize, Debug, Default)]
+struct Row {
+    poses: String,
+    ate_rmse: Option<f64>,
+    ate_mean: Option<f64>,
+    rot_err_mean_deg: Option<f64>,
+    rot_err_median_deg: Option<f64>,
+    test_pos_err_mean: Option<f64>,
+    test_rot_err_mean_deg: Option<f64>,
+    rpe_t_rmse: Option<f64>,
+    rpe_rot_mean_deg: Option<f64>,
+    test_psnr: Option<f64>,
+    test_ssim: Option<f64>,
+}
+
+#[derive(serde::Serialize, Debug)]
+struct Camera {
+    index: usize,
+    name: String,
+    is_test: bool,
+    pos_err: Option<f64>,
+    rot_err_deg: Option<f64>,
+}
+
+#[derive(serde::Serialize, Debug)]
+struct Report {
+    run: String,
+    checkpoint: String,
+    step: u64,
+    reference: String,
+    matched: usize,
+    cameras: usize,
+    path_extent: Option<f64>,
+    rows: Vec<Row>,
+    per_camera: Vec<Camera>,
+}
+
+fn basename(s: &str) -> String {
+    Path::new(s)
+        .file_name()
+        .map_or_else(|| s.to_owned(), |n| n.to_string_lossy().into_owned())
+}
+
+/// The reference pose of each of the run's cameras, where one is known, and its label.
+fn reference_poses(
+    run: &LoadedRun,
+    path: Option<&Path>,
+) -> anyhow::Result<(Vec<Option<DAffine3>>, String)> {
+    let Some(path) = path else {
+        let refs = run
+            .world
+            .get_resource::<ReferencePoses>()
+            .context("the run's scene has no reference poses; pass --reference")?;
+        return Ok((refs.0.clone(), "the scene's own".into()));
+    };
+    let label = path.display().to_string();
+    let scene_of = |root: &Path, format: SceneFormat| -> anyhow::Result<Vec<Option<DAffine3>>> {
+        let scene = read_scene(root, format, None)?;
+        let by_name: std::collections::BTreeMap<String, DAffine3> = scene
+            .frames
+            .iter()
+            .filter_map(|f| Some((basename(&f.path.to_string_lossy()), f.world_from_camera?)))
+            .collect();
+        Ok(run
+            .names
+            .iter()
+            .map(|n| by_name.get(&basename(n)).copied())
+            .collect())
+    };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+    let parent = path.parent().unwrap_or(Path::new("."));
+    let refs = if path.is_dir() {
+        scene_of(path, SceneFormat::Auto)?
+    } else {
+        match name.as_deref() {
+            Some("poses.json") => scene_of(parent, SceneFormat::PosesJson)?,
+            Some("transforms.json") => scene_of(parent, SceneFormat::Transforms)?,
+            Some("poses_bounds.npy") => scene_of(parent, SceneFormat::Llff)?,
+            _ => {
+                let text = std::fs::read_to_string(path).with_context(|| label.clone())?;
+                let poses = parse_tum(&text).map_err(|(line, why)| {
+                    anyhow::anyhow!("{label}: line {line}: {why} (read as a TUM trajectory)")
+                })?;
+                if poses.len() != run.names.len() {
+                    bail!(
+                        "{label}: {} poses, the run has {} cameras (a TUM reference is matched by camera index)",
+                        poses.len(),
+                        run.names.len()
+                    );
+                }
+                poses.into_iter().map(Some).collect()
+            }
+        }
+    };
+    Ok((refs, label))
+}
+
+fn daffine(a: &Affine3A) -> DAffine3 {
+    DAffine3::from_cols_array(&a.to_cols_array().map(f64::from))
+}
+
+/// Pose errors of `poses` against `refs` (row fields and per-camera errors).
+fn pose_row(
+    label: &str,
+    poses: &[Option<Affine3A>],
+    refs: &[Option<DAffine3>],
+    is_test: &[bool],
+) -> (Row, Vec<(usize, f64, f64)>) {
+    let pairs: Vec<(usize, DAffine3, DAffine3)> = poses
+        .iter()
+        .enumerate()
+        .filter_map(|(k, p)| Some((k, refs.get(k).copied().flatten()?, daffine(p.as_ref()?))))
+        .collect();
+    let (r, e): (Vec<DAffine3>, Vec<DAffine3>) = pairs.iter().map(|(_, r, e)| (*r, *e)).unzip();
+    let mut row = Row {
+        poses: label.to_owned(),
+        ..Row::default()
+    };
+    let mut per = Vec::new();
+    if let Some(te) = trajectory_error(&r, &e) {
+        row.ate_rmse = Some(te.ate_rmse);
+        row.ate_mean = Some(te.ate_mean);
+        let mut rots = te.rotation_error_deg.clone();
+        row.rot_err_mean_deg = Some(rots.iter().sum::<f64>() / rots.len().max(1) as f64);
+        rots.sort_by(f64::total_cmp);
+        row.rot_err_median_deg = rots.get(rots.len() / 2).copied();
+        let (mut tp, mut tr, mut n) = (0.0, 0.0, 0);
+        for ((k, rp, ep), rot) in pairs.iter().zip(&te.rotation_error_deg) {
+            let pos = te
+                .alignment
+                .transform_point(ep.translation)
+                .distance(rp.translation);
+            per.push((*k, pos, *rot));
+            if is_test[*k] {
+                tp += pos;
+                tr += rot;
+                n += 1;
+            }
+        }
+        if n > 0 {
+            row.test_pos_err_mean = Some(tp / f64::from(n));
+            row.test_rot_err_mean_deg = Some(tr / f64::from(n));
+        }
+    }
+    if let Some(rpe) = relative_pose_error(&r, &e) {
+        row.rpe_t_rmse = Some(rpe.translation_rmse);
+        row.rpe_rot_mean_deg = Some(rpe.rotation_mean_deg);
+    }
+    (row, per)
+}
+
+fn eval(args: &Args) -> anyhow::Result<Report> {
+    let run = load_run(&args.run)?;
+    let (refs, reference) = reference_poses(&run, args.reference.as_deref())?;
+    let s = &run.setup.setup;
+    let poses = current_poses(&run.state.pose_net, s);
+    let matched = poses
+        .iter()
+        .zip(&refs)
+        .filter(|(p, r)| p.is_some() && r.is_some())
+        .count();
+    if matched < 3 {
+        bail!(
+            "only {matched} of the run's cameras have both a pose and a reference pose (3 are needed)"
+        );
+    }
+    let centres: Vec<DVec3> = refs.iter().flatten().map(|p| p.translation).collect();
+    let path_extent = centres
+        .iter()
+        .flat_map(|a| centres.iter().map(move |b| a.distance(*b)))
+        .fold(0.0, f64::max);
+    let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
+    let field = fields(&run.state);
+    let test: Vec<usize> = (0..s.images.len())
+        .filter(|&k| s.is_test[k] && poses[k].is_some())
+        .collect();
+    let render_metrics = |poses: &[Option<Affine3A>]| -> (Option<f64>, Option<f64>) {
+        if args.no_render || test.is_empty() {
+            return (None, None);
+        }
+        let (mut p, mut q) = (0.0, 0.0);
+        for &k in &test {
+            let Some(pose) = poses[k] else { continue };
+            let img = &s.images[k];
+            let rgb = render_view(field, &s.cameras[k], &pose, &s.space, sampling);
+            let pred = ImageF::from_rgb(img.width, img.height, &rgb);
+            let truth = ImageF::from_rgb(img.width, img.height, &img.rgb);
+            p += psnr(&pred.data, &truth.data);
+            q += ssim(&pred, &truth);
+        }
+        let n = test.len() as f64;
+        (Some(p / n), Some(q / n))
+    };
+    let (mut row, per) = pose_row("pose net", &poses, &refs, &s.is_test);
+    (row.test_psnr, row.test_ssim) = render_metrics(&poses);
+    let mut rows = vec![row];
+    if args.refine > 0 {
+        let cfg = RefineConfig {
+            iters: args.refine,
+            rays: args.refine_rays,
+            lr: args.refine_lr,
+            seed: run.pipeline.file.run.seed,
+        };
+        let bar = progress_bar("refine", Some(test.len() as u64));
+        let mut refined = poses.clone();
+        for &k in &test {
+            let Some(init) = poses[k] else { continue };
+            let r = refine_pose(
+                field,
+                &s.cameras[k],
+                &s.images[k],
+                &init,
+                &s.space,
+                sampling,
+                &cfg,
+            );
+            refined[k] = Some(r.pose);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let (mut row, _) = pose_row(
+            &format!("refined ({} iters)", args.refine),
+            &refined,
+            &refs,
+            &s.is_test,
+        );
+        (row.test_psnr, row.test_ssim) = render_metrics(&refined);
+        rows.push(row);
+    }
+    let per_camera = (0..s.images.len())
+        .map(|k| {
+            let e = per.iter().find(|(i, _, _)| *i == k);
+            Camera {
+                index: k,
+                name: run.names[k].clone(),
+                is_test: s.is_test[k],
+                pos_err: e.map(|e| e.1),
+                rot_err_deg: e.map(|e| e.2),
+            }
+        })
+        .collect();
+    Ok(Report {
+        run: args.run.display().to_string(),
+        checkpoint: run.checkpoint.display().to_string(),
+        step: run.state.step,
+        reference,
+        matched,
+        cameras: s.images.len(),
+        path_extent: Some(path_extent),
+        rows,
+        per_camera,
+    })
+}
+
+fn table(r: &Report) -> String {
+    let f = |v: Option<f64>, digits: usize| {
+        v.map_or_else(|| "-".to_owned(), |v| format!("{v:.digits$}"))
+    };
+    let mut out = format!(
+        "run {} at step {} ({})\nreference: {} ({} of {} cameras matched, path extent {})\n\n",
+        r.run,
+        r.step,
+        r.checkpoint,
+        r.reference,
+        r.matched,
+        r.cameras,
+        f(r.path_extent, 4)
+    );
+    out.push_str(&format!(
+        "{:<20} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+        "poses",
+        "ATE rmse",
+        "ATE mean",
+        "rot mean",
+        "rot med",
+        "test pos",
+        "test rot",
+        "RPE t",
+        "RPE rot",
+        "PSNR",
+        "SSIM"
+    ));
+    for row in &r.rows {
+        out.push_str(&format!(
+            "{:<20} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+            row.poses,
+            f(row.ate_rmse, 4),
+            f(row.ate_mean, 4),
+            f(row.rot_err_mean_deg, 2),
+            f(row.rot_err_median_deg, 2),
+            f(row.test_pos_err_mean, 4),
+            f(row.test_rot_err_mean_deg, 2),
+            f(row.rpe_t_rmse, 4),
+            f(row.rpe_rot_mean_deg, 2),
+            f(row.test_psnr, 2),
+            f(row.test_ssim, 3),
+        ));
+    }
+    out.push_str("\nrotation errors in degrees; ATE, positions and RPE t in the reference's units; PSNR in dB over the test views\n");
+    out
+}

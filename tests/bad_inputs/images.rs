@@ -168,21 +168,37 @@ fn bad_images_fail_cleanly() {
         let pipe = fx.pipeline(&format!("i{i}"), &scene, "fx = 10.0");
         cases.push(fx.case(name, names, &pipe));
     }
-    // An unreadable file: permissions do not bind root, so only as another user.
+    // An unreadable file. Permissions do not bind root, so as root (CI) the case runs as
+    // the user nobody (setpriv, util-linux), writing its run into a folder open to it.
     let locked = folder_with("locked", &|d| {
         std::fs::write(d.join("locked.png"), encode(&img, image::ImageFormat::Png)).unwrap();
     });
     let locked_file = locked.join("locked.png");
-    std::fs::set_permissions(
-        &locked_file,
-        std::os::unix::fs::PermissionsExt::from_mode(0o000),
-    )
-    .unwrap();
+    let mode = |p: &Path, m: u32| {
+        std::fs::set_permissions(p, std::os::unix::fs::PermissionsExt::from_mode(m)).unwrap();
+    };
+    mode(&locked_file, 0o000);
+    let pipe = fx.pipeline("ilocked", &locked, "fx = 10.0");
     if std::fs::read(&locked_file).is_err() {
-        let pipe = fx.pipeline("ilocked", &locked, "fx = 10.0");
         cases.push(fx.case("unreadable file", "locked.png", &pipe));
+    } else if Path::new("/usr/bin/setpriv").exists() {
+        let open = dir.join("open_to_nobody");
+        std::fs::create_dir_all(&open).unwrap();
+        mode(&open, 0o777);
+        let mut command = std::process::Command::new("/usr/bin/setpriv");
+        command
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .arg(env!("CARGO_BIN_EXE_sanerf-run"))
+            .args([pipe.as_str(), "--run-dir"])
+            .arg(open.join("run"))
+            .env("RUST_LOG", "warn");
+        cases.push(super::Case {
+            name: "unreadable file (as nobody)",
+            names: "locked.png".into(),
+            command,
+        });
     } else {
-        eprintln!("unreadable file: skipped (running as root, which reads it)");
+        eprintln!("unreadable file: skipped (root reads it, and there is no setpriv)");
     }
     fx.check(cases);
 }

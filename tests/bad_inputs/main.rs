@@ -19,11 +19,12 @@ use common::{Synthetic, pipeline, run_ok, sanerf_run, snapshot, temp_dir};
 
 /// One bad input.
 pub struct Case {
-    name: &'static str,
+    /// What the case is.
+    pub name: &'static str,
     /// Text that the error must contain (the file or the key).
-    names: String,
+    pub names: String,
     /// The command, with its arguments.
-    command: Command,
+    pub command: Command,
 }
 
 impl Case {

@@ -181,7 +181,7 @@ fn bad_images_fail_cleanly() {
     let pipe = fx.pipeline("ilocked", &locked, "fx = 10.0");
     if std::fs::read(&locked_file).is_err() {
         cases.push(fx.case("unreadable file", "locked.png", &pipe));
-    } else if Path::new("/usr/bin/setpriv").exists() {
+    } else if nobody_can(&["-r", &pipe]) && nobody_can(&["-x", env!("CARGO_BIN_EXE_sanerf-run")]) {
         let open = dir.join("open_to_nobody");
         std::fs::create_dir_all(&open).unwrap();
         mode(&open, 0o777);
@@ -198,9 +198,25 @@ fn bad_images_fail_cleanly() {
             command,
         });
     } else {
-        eprintln!("unreadable file: skipped (root reads it, and there is no setpriv)");
+        eprintln!(
+            "unreadable file: skipped (root reads it, and the user nobody cannot reach the test's files)"
+        );
     }
     fx.check(cases);
+}
+
+/// Whether `test ARGS` succeeds as the user nobody (so that a case can run as nobody).
+fn nobody_can(args: &[&str]) -> bool {
+    std::process::Command::new("/usr/bin/setpriv")
+        .args([
+            "--reuid=65534",
+            "--regid=65534",
+            "--clear-groups",
+            "/usr/bin/test",
+        ])
+        .args(args)
+        .status()
+        .is_ok_and(|s| s.success())
 }
 
 /// Images that are unusual but valid decode to the right pixels, not an error.

@@ -121,17 +121,70 @@ pub struct Scan {
     pub damage: Option<String>,
 }
 
-fn owned(msg: mcap::Message<'_>) -> OwnedMessage {
-    OwnedMessage {
-        topic: msg.channel.topic.clone(),
-        schema: msg
-            .channel
-            .schema
-            .as_ref()
-            .map(|s| s.name.clone())
-            .unwrap_or_default(),
-        data: msg.data.into_owned(),
+/// The largest record the reader accepts: 64 times the file, between 64 MiB and 4 GiB. A
+/// record inside a compressed chunk may be larger than the file, but a corrupt length must
+/// not make the reader allocate without bound (mcap 0.26's `MessageStream` sets no limit
+/// there; `tools/fuzz` found a file that made it ask for 2^58 bytes).
+fn record_limit(file_len: usize) -> usize {
+    file_len.saturating_mul(64).clamp(64 << 20, 4 << 30)
+}
+
+/// The messages of an MCAP file in file order, then the first error, if any: records are
+/// read by mcap's sans-io reader with chunk CRCs checked and [`record_limit`], and
+/// messages are resolved against the channels and schemas read before them.
+fn messages(bytes: &[u8], mut f: impl FnMut(OwnedMessage) -> bool) -> Option<String> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    use std::collections::HashMap;
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(record_limit(bytes.len())),
+    );
+    let mut rest = bytes;
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            Ok(LinearReadEvent::Record { data, opcode }) => {
+                match mcap::parse_record(opcode, data) {
+                    Ok(mcap::records::Record::Schema { header, .. }) => {
+                        schemas.insert(header.id, header.name);
+                    }
+                    Ok(mcap::records::Record::Channel(c)) => {
+                        let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                        channels.insert(c.id, (c.topic, schema));
+                    }
+                    Ok(mcap::records::Record::Message { header, data }) => {
+                        let Some((topic, schema)) = channels.get(&header.channel_id) else {
+                            return Some(format!(
+                                "a message on unknown channel {}",
+                                header.channel_id
+                            ));
+                        };
+                        let msg = OwnedMessage {
+                            topic: topic.clone(),
+                            schema: schema.clone(),
+                            data: data.into_owned(),
+                        };
+                        if !f(msg) {
+                            return None;
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => return Some(e.to_string()),
+                }
+            }
+            Err(e) => return Some(e.to_string()),
+        }
     }
+    None
 }
 
 /// Scans the bytes of a stage file front to back, stopping at the first StageEnd or damaged record.
@@ -149,44 +202,29 @@ pub fn scan_marks(bytes: &[u8]) -> Scan {
 /// message read) and of [`scan_marks`] (keep the messages up to the last StageEnd whose count
 /// matches the messages before it).
 fn scan_until(bytes: &[u8], first: bool) -> Scan {
-    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
     let mut out = Scan::default();
-    let stream = match mcap::MessageStream::new_with_options(bytes, options) {
-        Ok(s) => s,
-        Err(e) => {
-            out.damage = Some(e.to_string());
-            return out;
-        }
-    };
     let (mut seen, mut kept) = (0u64, Vec::new());
-    for item in stream {
-        let msg = match item {
-            Ok(m) => m,
-            Err(e) => {
-                out.damage = Some(e.to_string());
-                break;
-            }
-        };
+    let mut bad_end = None;
+    let damage = messages(bytes, |msg| {
         seen += 1;
-        if msg.channel.topic != STAGE_END_TOPIC {
-            kept.push(owned(msg));
-            continue;
+        if msg.topic != STAGE_END_TOPIC {
+            kept.push(msg);
+            return true;
         }
-        match StageEnd::decode(msg.data.as_ref()) {
+        match StageEnd::decode(msg.data.as_slice()) {
             Ok(end) if first || end.message_count == seen - 1 => {
                 out.messages.append(&mut kept);
                 out.end = Some(end);
-                if first {
-                    break;
-                }
+                !first
             }
-            Ok(_) => {}
+            Ok(_) => true,
             Err(e) => {
-                out.damage = Some(format!("bad StageEnd: {e}"));
-                break;
+                bad_end = Some(format!("bad StageEnd: {e}"));
+                false
             }
         }
-    }
+    });
+    out.damage = bad_end.or(damage);
     if first && out.end.is_none() {
         out.messages.append(&mut kept);
     }

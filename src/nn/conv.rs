@@ -1,7 +1,12 @@
 //! Conv2d (stride 2, zero padding `(k - 1) / 2`, as the pose net's layers) by im2col + GEMM,
 //! and global average pooling, each with its backward pass. Tensors are one image, CHW.
 
+use rayon::prelude::*;
+
 use super::gemm::{Layout, gemm};
+
+/// im2col columns per tile of output rows (see [`Conv2d::forward`]).
+const TILE_COLUMNS: usize = 2048;
 
 /// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -45,27 +50,33 @@ impl Conv2d {
         )
     }
 
-    /// Calls `f(column index, image index)` for every pair of an im2col entry and the
-    /// pixel of the `inputs x h x w` image it holds (entries in the zero padding are skipped).
-    fn for_each_tap(&self, h: usize, w: usize, mut f: impl FnMut(usize, usize)) {
-        let (oh, ow) = self.output_size(h, w);
+    /// Calls `f(column index, image index)` for every pair of an im2col entry of the output
+    /// rows `rows` and the pixel of the `inputs x h x w` image it holds (entries in the zero
+    /// padding are skipped). Column indices count within those rows.
+    fn for_each_tap(
+        &self,
+        h: usize,
+        w: usize,
+        rows: std::ops::Range<usize>,
+        mut f: impl FnMut(usize, usize),
+    ) {
+        let (_, ow) = self.output_size(h, w);
+        let n = rows.len() * ow;
         let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
         for c in 0..self.inputs {
             for ky in 0..k {
                 for kx in 0..k {
                     let row = (c * k + ky) * k + kx;
-                    for oy in 0..oh {
+                    for (t, oy) in rows.clone().enumerate() {
                         let iy = (oy * s + ky) as isize - p;
                         if iy < 0 || iy >= h as isize {
                             continue;
                         }
+                        let base = (c * h + iy as usize) * w;
                         for ox in 0..ow {
                             let ix = (ox * s + kx) as isize - p;
                             if ix >= 0 && ix < w as isize {
-                                f(
-                                    row * oh * ow + oy * ow + ox,
-                                    (c * h + iy as usize) * w + ix as usize,
-                                );
+                                f(row * n + t * ow + ox, base + ix as usize);
                             }
                         }
                     }
@@ -74,75 +85,137 @@ impl Conv2d {
         }
     }
 
-    /// `(inputs * k * k) x (oh * ow)` patches of `x` (zero outside the image).
-    fn im2col(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let (oh, ow) = self.output_size(h, w);
-        let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * oh * ow];
-        self.for_each_tap(h, w, |col, pixel| cols[col] = x[pixel]);
+    /// `(inputs * k * k) x (rows * ow)` patches of `x` for the output rows `rows`.
+    fn im2col(&self, x: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
+        let (_, ow) = self.output_size(h, w);
+        let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * rows.len() * ow];
+        self.for_each_tap(h, w, rows, |col, pixel| cols[col] = x[pixel]);
         cols
     }
 
-    /// The convolution of the `inputs x h x w` image `x`: `outputs x oh x ow`.
+    /// The output-row tiles the work is split into: each about [`TILE_COLUMNS`] columns of
+    /// im2col, so that a tile's patches stay in cache. Fixed by the shape alone, so the
+    /// result does not depend on the thread count.
+    fn tiles(&self, h: usize, w: usize) -> Vec<std::ops::Range<usize>> {
+        let (oh, ow) = self.output_size(h, w);
+        let r = (TILE_COLUMNS / ow.max(1)).max(1);
+        (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect()
+    }
+
+    /// The convolution of the `inputs x h x w` image `x`: `outputs x oh x ow`. Tiles of
+    /// output rows run in parallel, each an im2col + GEMM.
     pub fn forward(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
         let (oh, ow) = self.output_size(h, w);
-        let cols = self.im2col(x, h, w);
-        let mut y: Vec<f32> = self
-            .bias
-            .iter()
-            .flat_map(|b| std::iter::repeat_n(*b, oh * ow))
-            .collect();
         let ckk = self.inputs * self.kernel * self.kernel;
-        gemm(
-            &self.weight,
-            Layout::Normal,
-            &cols,
-            Layout::Normal,
-            self.outputs,
-            ckk,
-            oh * ow,
-            1.0,
-            1.0,
-            &mut y,
-        );
+        let parts: Vec<(std::ops::Range<usize>, Vec<f32>)> = self
+            .tiles(h, w)
+            .into_par_iter()
+            .map(|rows| {
+                let n = rows.len() * ow;
+                let cols = self.im2col(x, h, w, rows.clone());
+                let mut y: Vec<f32> = self
+                    .bias
+                    .iter()
+                    .flat_map(|b| std::iter::repeat_n(*b, n))
+                    .collect();
+                gemm(
+                    &self.weight,
+                    Layout::Normal,
+                    &cols,
+                    Layout::Normal,
+                    self.outputs,
+                    ckk,
+                    n,
+                    1.0,
+                    1.0,
+                    &mut y,
+                );
+                (rows, y)
+            })
+            .collect();
+        let mut y = vec![0.0; self.outputs * oh * ow];
+        for (rows, part) in parts {
+            let n = rows.len() * ow;
+            for (o, src) in part.chunks_exact(n).enumerate() {
+                let at = o * oh * ow + rows.start * ow;
+                y[at..at + n].copy_from_slice(src);
+            }
+        }
         y
     }
 
     /// Gradients from `dy` (`outputs x oh x ow`): `dW = dy cols^T`, `db = sum dy`,
-    /// `dx = col2im(W^T dy)`.
+    /// `dx = col2im(W^T dy)`. Per tile of output rows, in parallel; the tiles' `dW` and
+    /// `dx` are summed in tile order.
     pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32]) -> Conv2dGrad {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
-        let cols = self.im2col(x, h, w);
+        let (k, p, s) = (self.kernel, self.padding(), self.stride);
+        // Per tile: its dW, the first input row it reaches, and dx over the rows it reaches.
+        let parts: Vec<(Vec<f32>, usize, Vec<f32>)> = self
+            .tiles(h, w)
+            .into_par_iter()
+            .map(|rows| {
+                let n = rows.len() * ow;
+                let cols = self.im2col(x, h, w, rows.clone());
+                let mut dy_t = Vec::with_capacity(self.outputs * n);
+                for o in 0..self.outputs {
+                    let at = o * oh * ow + rows.start * ow;
+                    dy_t.extend_from_slice(&dy[at..at + n]);
+                }
+                let mut weight = vec![0.0; self.outputs * ckk];
+                gemm(
+                    &dy_t,
+                    Layout::Normal,
+                    &cols,
+                    Layout::Transposed,
+                    self.outputs,
+                    n,
+                    ckk,
+                    1.0,
+                    0.0,
+                    &mut weight,
+                );
+                let mut dcols = vec![0.0; ckk * n];
+                gemm(
+                    &self.weight,
+                    Layout::Transposed,
+                    &dy_t,
+                    Layout::Normal,
+                    ckk,
+                    self.outputs,
+                    n,
+                    1.0,
+                    0.0,
+                    &mut dcols,
+                );
+                // col2im into the input rows this tile reads.
+                let first = (rows.start * s).saturating_sub(p);
+                let last = ((rows.end - 1) * s + k - p).min(h);
+                let span = last - first;
+                let mut dx = vec![0.0; self.inputs * span * w];
+                self.for_each_tap(h, w, rows, |col, pixel| {
+                    let (c, rest) = (pixel / (h * w), pixel % (h * w));
+                    dx[(c * span + rest / w - first) * w + rest % w] += dcols[col];
+                });
+                (weight, first, dx)
+            })
+            .collect();
         let mut weight = vec![0.0; self.outputs * ckk];
-        gemm(
-            dy,
-            Layout::Normal,
-            &cols,
-            Layout::Transposed,
-            self.outputs,
-            oh * ow,
-            ckk,
-            1.0,
-            0.0,
-            &mut weight,
-        );
-        let bias = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
-        let mut dcols = vec![0.0; ckk * oh * ow];
-        gemm(
-            &self.weight,
-            Layout::Transposed,
-            dy,
-            Layout::Normal,
-            ckk,
-            self.outputs,
-            oh * ow,
-            1.0,
-            0.0,
-            &mut dcols,
-        );
-        // col2im: each column entry adds back into the pixel it was read from.
         let mut input = vec![0.0; self.inputs * h * w];
-        self.for_each_tap(h, w, |col, pixel| input[pixel] += dcols[col]);
+        for (dw, first, dx) in parts {
+            weight.iter_mut().zip(&dw).for_each(|(a, b)| *a += b);
+            let span = dx.len() / (self.inputs * w).max(1);
+            for c in 0..self.inputs {
+                let src = &dx[c * span * w..(c + 1) * span * w];
+                let at = (c * h + first) * w;
+                input[at..at + span * w]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(a, b)| *a += b);
+            }
+        }
+        let bias = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
         Conv2dGrad {
             input,
             weight,
@@ -268,6 +341,71 @@ mod tests {
             }
             let sums: Vec<f32> = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
             assert_eq!(g.bias, sums);
+        }
+    }
+
+    /// An image wide enough for several tiles (one output row each): forward against the
+    /// definition, backward against central differences at sampled entries (tile
+    /// boundaries included), and bit-identical results in a 1-thread and a 2-thread pool.
+    #[test]
+    fn tiled_forward_and_backward_match_and_do_not_depend_on_threads() {
+        let (h, w) = (9, 2 * TILE_COLUMNS + 40);
+        let x = values(6, 2 * h * w);
+        for k in [7, 3] {
+            let c = conv(k);
+            let (oh, ow) = c.output_size(h, w);
+            assert!(c.tiles(h, w).len() >= oh, "one row per tile");
+            let (got, want) = (c.forward(&x, h, w), direct(&c, &x, h, w));
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!((a - b).abs() < 1e-4, "k {k} [{i}]: {a} != {b}");
+            }
+            let dy = values(7, 3 * oh * ow);
+            let loss = |c: &Conv2d, x: &[f32]| -> f64 {
+                c.forward(x, h, w)
+                    .iter()
+                    .zip(&dy)
+                    .map(|(y, g)| f64::from(*y) * f64::from(*g))
+                    .sum()
+            };
+            let g = c.backward(&x, h, w, &dy);
+            let eps = 1e-1f32;
+            // Input rows 1..4 are read by two tiles (stride 2); columns at both ends.
+            for (row, col) in [(0, 0), (1, 5), (2, w / 2), (3, w - 1), (4, 17), (8, w - 3)] {
+                let i = row * w + col;
+                let (mut p, mut m) = (x.clone(), x.clone());
+                p[i] += eps;
+                m[i] -= eps;
+                let fd = ((loss(&c, &p) - loss(&c, &m)) / (2.0 * f64::from(eps))) as f32;
+                assert!(
+                    (fd - g.input[i]).abs() < 2e-2,
+                    "k {k} dx[{row}, {col}]: finite difference {fd} vs analytic {}",
+                    g.input[i]
+                );
+            }
+            for i in [0, 5, c.weight.len() - 1] {
+                let (mut p, mut m) = (c.clone(), c.clone());
+                p.weight[i] += eps;
+                m.weight[i] -= eps;
+                let fd = ((loss(&p, &x) - loss(&m, &x)) / (2.0 * f64::from(eps))) as f32;
+                let tol = 1e-3 * fd.abs().max(1.0);
+                assert!(
+                    (fd - g.weight[i]).abs() < tol,
+                    "k {k} dW[{i}]: finite difference {fd} vs analytic {}",
+                    g.weight[i]
+                );
+            }
+            let pool = |n: usize| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .unwrap()
+                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy)))
+            };
+            let (one, two) = (pool(1), pool(2));
+            assert!(
+                one.0 == two.0 && one.1 == two.1,
+                "k {k}: threads change the result"
+            );
         }
     }
 

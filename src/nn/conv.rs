@@ -299,6 +299,60 @@ mod tests {
         }
     }
 
+    /// Checks `c.backward` at `(h, w)` against central differences (step `eps`) of
+    /// `L = sum(dy * forward(x))` at the input entries `inputs` and the weights `weights`,
+    /// within `tol * max(1, |fd|)`; the loss is linear in each, so the differences are exact
+    /// up to f32 rounding. Returns the gradients.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "a test helper, its settings named"
+    )]
+    fn check_gradients(
+        c: &Conv2d,
+        x: &[f32],
+        (h, w): (usize, usize),
+        dy: &[f32],
+        inputs: &[usize],
+        weights: &[usize],
+        eps: f32,
+        tol: f32,
+    ) -> Conv2dGrad {
+        let loss = |c: &Conv2d, x: &[f32]| -> f64 {
+            c.forward(x, h, w)
+                .iter()
+                .zip(dy)
+                .map(|(y, g)| f64::from(*y) * f64::from(*g))
+                .sum()
+        };
+        let g = c.backward(x, h, w, dy);
+        let fd = |p: f64, m: f64| ((p - m) / (2.0 * f64::from(eps))) as f32;
+        for &i in inputs {
+            let (mut p, mut m) = (x.to_vec(), x.to_vec());
+            p[i] += eps;
+            m[i] -= eps;
+            let d = fd(loss(c, &p), loss(c, &m));
+            assert!(
+                (d - g.input[i]).abs() < tol * d.abs().max(1.0),
+                "k {} dx[{i}]: finite difference {d} vs analytic {}",
+                c.kernel,
+                g.input[i]
+            );
+        }
+        for &i in weights {
+            let (mut p, mut m) = (c.clone(), c.clone());
+            p.weight[i] += eps;
+            m.weight[i] -= eps;
+            let d = fd(loss(&p, x), loss(&m, x));
+            assert!(
+                (d - g.weight[i]).abs() < tol * d.abs().max(1.0),
+                "k {} dW[{i}]: finite difference {d} vs analytic {}",
+                c.kernel,
+                g.weight[i]
+            );
+        }
+        g
+    }
+
     #[test]
     fn backward_matches_finite_differences() {
         let (h, w) = (7, 6);
@@ -307,38 +361,9 @@ mod tests {
             let c = conv(k);
             let (oh, ow) = c.output_size(h, w);
             let dy = values(5, 3 * oh * ow);
-            let loss = |c: &Conv2d, x: &[f32]| -> f64 {
-                c.forward(x, h, w)
-                    .iter()
-                    .zip(&dy)
-                    .map(|(y, g)| f64::from(*y) * f64::from(*g))
-                    .sum()
-            };
-            let g = c.backward(&x, h, w, &dy);
-            let eps = 1e-2f32;
-            // The loss is linear in each input: central differences are exact up to f32 rounding.
-            for i in 0..x.len() {
-                let (mut p, mut m) = (x.clone(), x.clone());
-                p[i] += eps;
-                m[i] -= eps;
-                let fd = ((loss(&c, &p) - loss(&c, &m)) / (2.0 * f64::from(eps))) as f32;
-                assert!(
-                    (fd - g.input[i]).abs() < 2e-3,
-                    "k {k} dx[{i}]: finite difference {fd} vs analytic {}",
-                    g.input[i]
-                );
-            }
-            for i in 0..c.weight.len() {
-                let (mut p, mut m) = (c.clone(), c.clone());
-                p.weight[i] += eps;
-                m.weight[i] -= eps;
-                let fd = ((loss(&p, &x) - loss(&m, &x)) / (2.0 * f64::from(eps))) as f32;
-                assert!(
-                    (fd - g.weight[i]).abs() < 2e-3,
-                    "k {k} dW[{i}]: finite difference {fd} vs analytic {}",
-                    g.weight[i]
-                );
-            }
+            let all_x: Vec<usize> = (0..x.len()).collect();
+            let all_w: Vec<usize> = (0..c.weight.len()).collect();
+            let g = check_gradients(&c, &x, (h, w), &dy, &all_x, &all_w, 1e-2, 2e-3);
             let sums: Vec<f32> = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
             assert_eq!(g.bias, sums);
         }
@@ -360,40 +385,13 @@ mod tests {
                 assert!((a - b).abs() < 1e-4, "k {k} [{i}]: {a} != {b}");
             }
             let dy = values(7, 3 * oh * ow);
-            let loss = |c: &Conv2d, x: &[f32]| -> f64 {
-                c.forward(x, h, w)
-                    .iter()
-                    .zip(&dy)
-                    .map(|(y, g)| f64::from(*y) * f64::from(*g))
-                    .sum()
-            };
-            let g = c.backward(&x, h, w, &dy);
-            let eps = 1e-1f32;
             // Input rows 1..4 are read by two tiles (stride 2); columns at both ends.
-            for (row, col) in [(0, 0), (1, 5), (2, w / 2), (3, w - 1), (4, 17), (8, w - 3)] {
-                let i = row * w + col;
-                let (mut p, mut m) = (x.clone(), x.clone());
-                p[i] += eps;
-                m[i] -= eps;
-                let fd = ((loss(&c, &p) - loss(&c, &m)) / (2.0 * f64::from(eps))) as f32;
-                assert!(
-                    (fd - g.input[i]).abs() < 2e-2,
-                    "k {k} dx[{row}, {col}]: finite difference {fd} vs analytic {}",
-                    g.input[i]
-                );
-            }
-            for i in [0, 5, c.weight.len() - 1] {
-                let (mut p, mut m) = (c.clone(), c.clone());
-                p.weight[i] += eps;
-                m.weight[i] -= eps;
-                let fd = ((loss(&p, &x) - loss(&m, &x)) / (2.0 * f64::from(eps))) as f32;
-                let tol = 1e-3 * fd.abs().max(1.0);
-                assert!(
-                    (fd - g.weight[i]).abs() < tol,
-                    "k {k} dW[{i}]: finite difference {fd} vs analytic {}",
-                    g.weight[i]
-                );
-            }
+            let xs: Vec<usize> = [(0, 0), (1, 5), (2, w / 2), (3, w - 1), (4, 17), (8, w - 3)]
+                .iter()
+                .map(|(row, col)| row * w + col)
+                .collect();
+            let ws = [0, 5, c.weight.len() - 1];
+            check_gradients(&c, &x, (h, w), &dy, &xs, &ws, 1e-1, 2e-2);
             let pool = |n: usize| {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(n)

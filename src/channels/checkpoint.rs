@@ -8,6 +8,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+use super::reader::{Fields, for_each_record, op};
 use super::writer::{PROFILE, wall_clock_ns};
 use super::{LogError, ReadError};
 
@@ -113,31 +114,41 @@ pub fn read_checkpoint(path: &Path) -> Result<Vec<Tensor>, ReadError> {
         stage: "checkpoint",
         why,
     };
-    let summary = mcap::Summary::read(&bytes)
-        .map_err(|e| bad(e.to_string()))?
-        .ok_or_else(|| bad("no summary".into()))?;
-    summary
-        .attachment_indexes
-        .iter()
-        .map(|index| {
-            let a = mcap::read::attachment(&bytes, index).map_err(|e| bad(e.to_string()))?;
-            let (media_type, shape) = a
-                .media_type
-                .split_once("; shape=")
-                .unwrap_or((&a.media_type, ""));
-            let shape = shape
-                .split('x')
-                .filter(|s| !s.is_empty())
-                .map(str::parse)
-                .collect::<Result<_, _>>();
-            Ok(Tensor {
-                name: a.name.clone(),
-                media_type: media_type.to_owned(),
-                shape: shape.map_err(|_| bad(format!("bad shape in {}", a.media_type)))?,
-                data: a.data.into_owned(),
-            })
-        })
-        .collect()
+    let mut tensors = Vec::new();
+    let damage = for_each_record(&bytes, true, |opcode, body| {
+        if opcode != op::ATTACHMENT {
+            return Ok(true);
+        }
+        // log_time, create_time, name, media_type, data (u64 length), crc of the rest.
+        let mut r = Fields(body);
+        let _times: [u8; 16] = r.int()?;
+        let name = r.string()?.to_owned();
+        let typed = r.string()?.to_owned();
+        let data = r.bytes64()?.to_vec();
+        let covered = r.offset(body);
+        let crc = u32::from_le_bytes(r.int()?);
+        if crc != 0 && crc != crc32fast::hash(&body[..covered]) {
+            return Err(format!("attachment {name}: bad CRC"));
+        }
+        let (media_type, shape) = typed.split_once("; shape=").unwrap_or((&typed, ""));
+        let shape = shape
+            .split('x')
+            .filter(|s| !s.is_empty())
+            .map(str::parse)
+            .collect::<Result<_, _>>()
+            .map_err(|_| format!("bad shape in {typed}"))?;
+        tensors.push(Tensor {
+            name,
+            media_type: media_type.to_owned(),
+            shape,
+            data,
+        });
+        Ok(true)
+    });
+    match damage {
+        Some(why) => Err(bad(why)),
+        None => Ok(tensors),
+    }
 }
 
 #[cfg(test)]

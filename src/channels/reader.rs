@@ -1,7 +1,10 @@
 //! Reading stage files back, for resume: whole stages or nothing.
 //!
-//! A stage file is scanned front to back with `IgnoreEndMagic` and chunk CRCs
-//! checked, stopping at the first damaged record (DESIGN.md §2). The stage is
+//! A stage file is scanned front to back (no end magic needed, chunk CRCs checked),
+//! stopping at the first damaged record (DESIGN.md §2). Records come from mcap's sans-io
+//! reader with a length limit, and the few record kinds read here are parsed with every
+//! length checked ([`Fields`]): mcap 0.26's `MessageStream` and `parse_record` allocate
+//! whatever a corrupt length asks (two fuzz finds, in `tools/fuzz/regressions`). The stage is
 //! complete only if a `StageEnd` for it was read, its count matches the messages
 //! before it, and its config hash is the one expected.
 
@@ -129,21 +132,24 @@ fn record_limit(file_len: usize) -> usize {
     file_len.saturating_mul(64).clamp(64 << 20, 4 << 30)
 }
 
-/// The messages of an MCAP file in file order, then the first error, if any: records are
-/// read by mcap's sans-io reader with chunk CRCs checked and [`record_limit`], and
-/// messages are resolved against the channels and schemas read before them.
-fn messages(bytes: &[u8], mut f: impl FnMut(OwnedMessage) -> bool) -> Option<String> {
+/// Every record of an MCAP file, chunks unpacked, as `f(opcode, body)` until `f` says stop;
+/// then the first error, if any. Records are read by mcap's sans-io reader with chunk CRCs
+/// checked and [`record_limit`]; with `strict_end` a missing footer or end magic is an
+/// error too. Only the caller parses the bodies (see [`Fields`]), so that a corrupt length
+/// inside a record is a bounds error, not an allocation.
+pub(super) fn for_each_record(
+    bytes: &[u8],
+    strict_end: bool,
+    mut f: impl FnMut(u8, &[u8]) -> Result<bool, String>,
+) -> Option<String> {
     use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
-    use std::collections::HashMap;
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
-            .with_skip_end_magic(true)
+            .with_skip_end_magic(!strict_end)
             .with_validate_chunk_crcs(true)
             .with_record_length_limit(record_limit(bytes.len())),
     );
     let mut rest = bytes;
-    let mut schemas: HashMap<u16, String> = HashMap::new();
-    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
     while let Some(event) = reader.next_event() {
         match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
@@ -152,39 +158,118 @@ fn messages(bytes: &[u8], mut f: impl FnMut(OwnedMessage) -> bool) -> Option<Str
                 reader.notify_read(n);
                 rest = &rest[n..];
             }
-            Ok(LinearReadEvent::Record { data, opcode }) => {
-                match mcap::parse_record(opcode, data) {
-                    Ok(mcap::records::Record::Schema { header, .. }) => {
-                        schemas.insert(header.id, header.name);
-                    }
-                    Ok(mcap::records::Record::Channel(c)) => {
-                        let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                        channels.insert(c.id, (c.topic, schema));
-                    }
-                    Ok(mcap::records::Record::Message { header, data }) => {
-                        let Some((topic, schema)) = channels.get(&header.channel_id) else {
-                            return Some(format!(
-                                "a message on unknown channel {}",
-                                header.channel_id
-                            ));
-                        };
-                        let msg = OwnedMessage {
-                            topic: topic.clone(),
-                            schema: schema.clone(),
-                            data: data.into_owned(),
-                        };
-                        if !f(msg) {
-                            return None;
-                        }
-                    }
-                    Ok(_) => {}
-                    Err(e) => return Some(e.to_string()),
-                }
-            }
+            Ok(LinearReadEvent::Record { data, opcode }) => match f(opcode, data) {
+                Ok(true) => {}
+                Ok(false) => return None,
+                Err(e) => return Some(e),
+            },
             Err(e) => return Some(e.to_string()),
         }
     }
     None
+}
+
+/// MCAP record opcodes this crate reads.
+pub(super) mod op {
+    /// Schema.
+    pub const SCHEMA: u8 = 0x03;
+    /// Channel.
+    pub const CHANNEL: u8 = 0x04;
+    /// Message.
+    pub const MESSAGE: u8 = 0x05;
+    /// Attachment.
+    pub const ATTACHMENT: u8 = 0x09;
+}
+
+/// The fields of one record body, read front to back with every length checked against
+/// what is left (MCAP's little-endian integers and u32-prefixed strings and byte arrays).
+pub(super) struct Fields<'a>(pub &'a [u8]);
+
+impl<'a> Fields<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        if n > self.0.len() {
+            return Err(format!("a record field of {n} bytes runs past its record"));
+        }
+        let (head, tail) = self.0.split_at(n);
+        self.0 = tail;
+        Ok(head)
+    }
+
+    /// A little-endian integer of `N` bytes.
+    pub fn int<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        let b = self.take(N)?;
+        let mut out = [0u8; N];
+        out.copy_from_slice(b);
+        Ok(out)
+    }
+
+    /// Bytes prefixed by their u32 length.
+    pub fn bytes32(&mut self) -> Result<&'a [u8], String> {
+        let n = u32::from_le_bytes(self.int()?) as usize;
+        self.take(n)
+    }
+
+    /// Bytes prefixed by their u64 length.
+    pub fn bytes64(&mut self) -> Result<&'a [u8], String> {
+        let n = usize::try_from(u64::from_le_bytes(self.int()?)).unwrap_or(usize::MAX);
+        self.take(n)
+    }
+
+    /// A UTF-8 string prefixed by its u32 length.
+    pub fn string(&mut self) -> Result<&'a str, String> {
+        std::str::from_utf8(self.bytes32()?).map_err(|e| format!("a record string: {e}"))
+    }
+
+    /// What is left.
+    pub fn rest(&self) -> &'a [u8] {
+        self.0
+    }
+
+    /// How many bytes were read of `body` so far.
+    pub fn offset(&self, body: &[u8]) -> usize {
+        body.len() - self.0.len()
+    }
+}
+
+/// The messages of an MCAP file in file order, until `f` says stop, then the first error,
+/// if any. Messages are resolved against the channels and schemas read before them.
+fn messages(bytes: &[u8], mut f: impl FnMut(OwnedMessage) -> bool) -> Option<String> {
+    use std::collections::HashMap;
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
+    for_each_record(bytes, false, |opcode, body| {
+        let mut r = Fields(body);
+        match opcode {
+            op::SCHEMA => {
+                let id = u16::from_le_bytes(r.int()?);
+                schemas.insert(id, r.string()?.to_owned());
+            }
+            op::CHANNEL => {
+                let id = u16::from_le_bytes(r.int()?);
+                let schema_id = u16::from_le_bytes(r.int()?);
+                let topic = r.string()?.to_owned();
+                let schema = schemas.get(&schema_id).cloned().unwrap_or_default();
+                channels.insert(id, (topic, schema));
+            }
+            op::MESSAGE => {
+                let channel = u16::from_le_bytes(r.int()?);
+                let _sequence: [u8; 4] = r.int()?;
+                let _log_time: [u8; 8] = r.int()?;
+                let _publish_time: [u8; 8] = r.int()?;
+                let Some((topic, schema)) = channels.get(&channel) else {
+                    return Err(format!("a message on unknown channel {channel}"));
+                };
+                let msg = OwnedMessage {
+                    topic: topic.clone(),
+                    schema: schema.clone(),
+                    data: r.rest().to_vec(),
+                };
+                return Ok(f(msg));
+            }
+            _ => {}
+        }
+        Ok(true)
+    })
 }
 
 /// Scans the bytes of a stage file front to back, stopping at the first StageEnd or damaged record.

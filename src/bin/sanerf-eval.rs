@@ -251,6 +251,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             return (None, None);
         }
         let (mut p, mut q) = (0.0, 0.0);
+        let bar = progress_bar("render", Some(test.len() as u64));
         for &k in &test {
             let Some(pose) = poses[k] else { continue };
             let img = &s.images[k];
@@ -259,7 +260,9 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             let truth = ImageF::from_rgb(img.width, img.height, &img.rgb);
             p += psnr(&pred.data, &truth.data);
             q += ssim(&pred, &truth);
+            bar.inc(1);
         }
+        bar.finish_and_clear();
         let n = test.len() as f64;
         (Some(p / n), Some(q / n))
     };

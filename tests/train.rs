@@ -163,6 +163,48 @@ fn a_divergence_stops_cleanly_and_a_lower_rate_resumes() {
     );
 }
 
+/// A NaN injected into step 4's field gradient (`SANERF_INJECT_NAN_AT_STEP`) stops the run
+/// with a clear error before any parameter moves; the step-3 checkpoint is kept as it
+/// was, and the resumed run ends exactly where an uninterrupted one does (1 thread).
+#[test]
+fn an_injected_nan_stops_the_step_and_the_run_resumes_equal() {
+    let dir = temp_dir("train_inject_nan");
+    let whole = dir.join("whole");
+    ok(run_threads(1, &whole, &[]));
+    let rd = dir.join("run");
+    let out = smoke_command(1, &rd, &[])
+        .env(sanerf::stages::loss::INJECT_NAN_AT_STEP, "4")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("training diverged at step 4") && stderr.contains("field gradient"),
+        "{stderr}"
+    );
+    let kept = rd.join("ckpt/step_000003.mcap");
+    let bytes = std::fs::read(&kept).unwrap();
+    assert!(
+        state(&rd, 3) == state(&whole, 3),
+        "the last good checkpoint differs"
+    );
+    assert!(
+        !rd.join("ckpt/step_000006.mcap").exists(),
+        "a checkpoint was written after the NaN"
+    );
+    ok(run_threads(1, &rd, &["--resume"]));
+    assert_eq!(
+        std::fs::read(&kept).unwrap(),
+        bytes,
+        "the resume rewrote the kept checkpoint"
+    );
+    assert!(
+        state(&rd, 6) == state(&whole, 6),
+        "the resumed run ends elsewhere"
+    );
+}
+
 #[test]
 fn cutting_the_pose_gradient_freezes_the_pose_net() {
     let dir = temp_dir("train_frozen");

@@ -111,6 +111,21 @@ fn finite(v: &[f32]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+/// The environment variable of the NaN fault injection (for tests).
+pub const INJECT_NAN_AT_STEP: &str = "SANERF_INJECT_NAN_AT_STEP";
+
+/// Whether to inject a NaN at `step`: with `SANERF_INJECT_NAN_AT_STEP=N`, the field
+/// gradient of step N gets a NaN, as a broken kernel would give it, so that a test sees
+/// the divergence guard act on a real NaN.
+fn inject_nan(step: u64) -> bool {
+    static AT: std::sync::OnceLock<Option<u64>> = std::sync::OnceLock::new();
+    *AT.get_or_init(|| {
+        std::env::var(INJECT_NAN_AT_STEP)
+            .ok()
+            .and_then(|v| v.parse().ok())
+    }) == Some(step)
+}
+
 #[expect(clippy::too_many_arguments, reason = "one system, its resources named")]
 fn loss_system(
     mut commands: Commands,
@@ -139,7 +154,12 @@ fn loss_system(
         return Err(diverged("the loss"));
     }
     let state = &trainer.0;
-    let g = render_backward(fields(state), &b.rays, &renders.0, &grads);
+    let mut g = render_backward(fields(state), &b.rays, &renders.0, &grads);
+    if inject_nan(step.0)
+        && let Some(v) = g.coarse.first_mut().and_then(|t| t.first_mut())
+    {
+        *v = f32::NAN;
+    }
     // Back to world rays, then to each non-anchor view's relative pose.
     let mut d_out = pose_output_grad(
         &setup.setup.space,

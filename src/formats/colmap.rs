@@ -34,22 +34,14 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
             "no COLMAP model (cameras.bin or cameras.txt) in sparse/0, sparse or the folder",
         ));
     };
-    let binary = dir.join("cameras.bin").is_file();
-    let (cameras_file, images_file) = if binary {
-        (dir.join("cameras.bin"), dir.join("images.bin"))
+    let (cameras_file, images_file, cameras, mut list) = if dir.join("cameras.bin").is_file() {
+        let (c, i) = (dir.join("cameras.bin"), dir.join("images.bin"));
+        let (cameras, list) = (read_cameras_bin(&c)?, read_images_bin(&i)?);
+        (c, i, cameras, list)
     } else {
-        (dir.join("cameras.txt"), dir.join("images.txt"))
-    };
-    let (cameras, mut list) = if binary {
-        (
-            read_cameras_bin(&cameras_file)?,
-            read_images_bin(&images_file)?,
-        )
-    } else {
-        (
-            read_cameras_txt(&cameras_file)?,
-            read_images_txt(&images_file)?,
-        )
+        let (c, i) = (dir.join("cameras.txt"), dir.join("images.txt"));
+        let (cameras, list) = (read_cameras_txt(&c)?, read_images_txt(&i)?);
+        (c, i, cameras, list)
     };
     list.sort_by(|a, b| a.name.cmp(&b.name));
     list.into_iter()

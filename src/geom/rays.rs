@@ -14,13 +14,18 @@ pub struct Ray {
     pub direction: Vec3,
 }
 
-/// The ray through pixel `(x, y)` (OpenCV pixel centres) of `camera` at `world_from_camera`.
-pub fn ray_from_pixel(camera: &Pinhole, world_from_camera: &Affine3A, x: f32, y: f32) -> Ray {
-    let d_cam = Vec3::new(
+/// The camera-frame direction (z = 1) through pixel `(x, y)` (OpenCV pixel centres).
+pub fn camera_direction(camera: &Pinhole, x: f32, y: f32) -> Vec3 {
+    Vec3::new(
         (x - camera.cx as f32) / camera.fx as f32,
         (y - camera.cy as f32) / camera.fy as f32,
         1.0,
-    );
+    )
+}
+
+/// The ray through pixel `(x, y)` (OpenCV pixel centres) of `camera` at `world_from_camera`.
+pub fn ray_from_pixel(camera: &Pinhole, world_from_camera: &Affine3A, x: f32, y: f32) -> Ray {
+    let d_cam = camera_direction(camera, x, y);
     Ray {
         origin: world_from_camera.translation.into(),
         direction: world_from_camera.transform_vector3(d_cam),

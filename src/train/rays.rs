@@ -6,7 +6,7 @@
 use glam::{Affine3A, Vec3};
 
 use crate::geom::Pinhole;
-use crate::geom::rays::{Ray, ndc_ray, ndc_ray_backward, ray_from_pixel};
+use crate::geom::rays::{Ray, camera_direction, ndc_ray, ndc_ray_backward, ray_from_pixel};
 use crate::rng::SplitMix64;
 
 /// An RGB image as `f32` in [0, 1], row-major.
@@ -143,13 +143,8 @@ pub struct RayBatch {
 
 impl RayBatch {
     fn push(&mut self, view: u8, v: &View<'_>, x: f32, y: f32, target: Vec3, space: &Space) {
-        let c = v.camera;
-        let d_cam = Vec3::new(
-            (x - c.cx as f32) / c.fx as f32,
-            (y - c.cy as f32) / c.fy as f32,
-            1.0,
-        );
-        let world = ray_from_pixel(c, &v.pose, x, y);
+        let d_cam = camera_direction(v.camera, x, y);
+        let world = ray_from_pixel(v.camera, &v.pose, x, y);
         self.view.push(view);
         self.d_cam.push(d_cam);
         self.rays.push(space.warp(world));

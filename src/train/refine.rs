@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::rays::{ImageF32, Space};
 use crate::geom::Pinhole;
 use crate::geom::pose::{Pose6, compose, rays_backward};
-use crate::geom::rays::{Ray, ray_from_pixel};
+use crate::geom::rays::{Ray, camera_direction, ray_from_pixel};
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::render::batch::{Fields, PassGrad, RayGrad, Sampling, render, render_backward};
 use crate::rng::SplitMix64;
@@ -80,11 +80,7 @@ pub fn refine_pose(
         for _ in 0..cfg.rays {
             let (x, y) = (rng.below(image.width), rng.below(image.height));
             let (xf, yf) = (x as f32, y as f32);
-            d_cam.push(Vec3::new(
-                (xf - camera.cx as f32) / camera.fx as f32,
-                (yf - camera.cy as f32) / camera.fy as f32,
-                1.0,
-            ));
+            d_cam.push(camera_direction(camera, xf, yf));
             world.push(ray_from_pixel(camera, &pose, xf, yf));
             target.push(image.at(x, y));
         }

@@ -52,12 +52,15 @@ impl Conv2d {
 
     /// Calls `f(column index, image index)` for every pair of an im2col entry of the output
     /// rows `rows` and the pixel of the `inputs x h x w` image it holds (entries in the zero
-    /// padding are skipped). Column indices count within those rows.
+    /// padding are skipped). Column indices count within those rows; image indices count
+    /// in a buffer holding only the input rows `window` of each channel, which must cover
+    /// every row those output rows read.
     fn for_each_tap(
         &self,
         h: usize,
         w: usize,
         rows: std::ops::Range<usize>,
+        window: std::ops::Range<usize>,
         mut f: impl FnMut(usize, usize),
     ) {
         let (_, ow) = self.output_size(h, w);
@@ -72,7 +75,7 @@ impl Conv2d {
                         if iy < 0 || iy >= h as isize {
                             continue;
                         }
-                        let base = (c * h + iy as usize) * w;
+                        let base = (c * window.len() + iy as usize - window.start) * w;
                         for ox in 0..ow {
                             let ix = (ox * s + kx) as isize - p;
                             if ix >= 0 && ix < w as isize {
@@ -89,7 +92,7 @@ impl Conv2d {
     fn im2col(&self, x: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
         let (_, ow) = self.output_size(h, w);
         let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * rows.len() * ow];
-        self.for_each_tap(h, w, rows, |col, pixel| cols[col] = x[pixel]);
+        self.for_each_tap(h, w, rows, 0..h, |col, pixel| cols[col] = x[pixel]);
         cols
     }
 
@@ -194,9 +197,8 @@ impl Conv2d {
                 let last = ((rows.end - 1) * s + k - p).min(h);
                 let span = last - first;
                 let mut dx = vec![0.0; self.inputs * span * w];
-                self.for_each_tap(h, w, rows, |col, pixel| {
-                    let (c, rest) = (pixel / (h * w), pixel % (h * w));
-                    dx[(c * span + rest / w - first) * w + rest % w] += dcols[col];
+                self.for_each_tap(h, w, rows, first..last, |col, pixel| {
+                    dx[pixel] += dcols[col];
                 });
                 (weight, first, dx)
             })

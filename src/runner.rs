@@ -303,7 +303,7 @@ fn checkpoint_hash(pipeline: &Pipeline, meta: &RunMetadata) -> String {
         "preprocess": meta.stage_hashes.get(&Stage::ReferenceFrame),
         "field": f.render.field_config(),
         "fine_field": f.render.separate_fine_field(),
-        "pose_net": [format!("{:?}", f.pose_net.init), f.pose_net.output_scale.to_string()],
+        "pose_net": [format!("{:?}", f.pose_net.init), f.pose_net.output_scale.to_string(), format!("{:?}", f.pose_net.kind), f.pose_net.spread.to_string()],
         "ray_space": [f.ray_batch.ndc.to_string(), f.ray_batch.near.to_string(), f.ray_batch.far.to_string()],
         "seed": f.run.seed,
     });
@@ -440,6 +440,9 @@ fn train(
                     a.config = cfg;
                 }
             }
+            if let Some(fp) = &mut state.frame_poses {
+                fp.adam.config = pose;
+            }
             state
         }
         None => training::fresh_state(
@@ -452,6 +455,15 @@ fn train(
     };
     if state.step == 0 {
         state.pose_net.scale = f.pose_net.output_scale;
+        if f.pose_net.kind == crate::stages::pose_net::PoseModel::PerFrame {
+            state.frame_poses = Some(crate::train::state::FramePoses::new(
+                setup.setup.images.len(),
+                setup.setup.reference,
+                f.pose_net.spread,
+                f.run.seed,
+                f.pose_net.adam(),
+            ));
+        }
     }
     let start = state.step;
     let segment = std::fs::read_dir(run_dir)

@@ -372,7 +372,7 @@ fn export_writes_the_runs_current_poses() {
     let got =
         sanerf::formats::export::parse_tum(&std::fs::read_to_string(&tum_path).unwrap()).unwrap();
     let run = sanerf::runner::load_run(&rd).unwrap();
-    let want: Vec<_> = sanerf::train::state::current_poses(&run.state.pose_net, &run.setup.setup)
+    let want: Vec<_> = sanerf::train::state::current_poses(&run.state, &run.setup.setup)
         .into_iter()
         .flatten()
         .collect();

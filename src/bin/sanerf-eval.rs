@@ -225,7 +225,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     let run = load_run(&args.run)?;
     let (refs, reference) = reference_poses(&run, args.reference.as_deref())?;
     let s = &run.setup.setup;
-    let poses = current_poses(&run.state.pose_net, s);
+    let poses = current_poses(&run.state, s);
     let matched = poses
         .iter()
         .zip(&refs)

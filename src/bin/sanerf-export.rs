@@ -65,7 +65,7 @@ fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 
 fn export(args: &Args) -> anyhow::Result<PathBuf> {
     let run = load_run(&args.run)?;
-    let poses = current_poses(&run.state.pose_net, &run.setup.setup);
+    let poses = current_poses(&run.state, &run.setup.setup);
     let cams = &run.setup.setup.cameras;
     let mut views: Vec<View> = Vec::new();
     let mut indices = Vec::new();

@@ -115,7 +115,7 @@ fn render(args: &Args) -> anyhow::Result<PathBuf> {
     let f = &run.pipeline.file;
     let sampling = f.render.sampling(run.setup.t_range, false);
     let field = fields(&run.state);
-    let poses = current_poses(&run.state.pose_net, s);
+    let poses = current_poses(&run.state, s);
     let meta = RunMetadata {
         config_toml: run.pipeline.to_toml(),
         config_hash: run.pipeline.hash(),

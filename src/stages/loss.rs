@@ -171,7 +171,7 @@ fn loss_system(
     );
     if step.0.is_multiple_of(50) {
         log::debug!(
-            "step {}: dL/d(pose outputs) {d_out:?}, rel {:?}",
+            "step {}: {terms:?}, dL/d(pose outputs) {d_out:?}, rel {:?}",
             step.0,
             poses.rel
         );
@@ -179,8 +179,16 @@ fn loss_system(
     if cfg.freeze_poses || pose_cfg.known_poses {
         d_out = [0.0; 12];
     }
-    let pg = state.pose_net.backward(&poses.cache, &d_out);
-    let pose_grads = pg.into_tensors();
+    let pose_grads = match &poses.cache {
+        Some(cache) => state.pose_net.backward(cache, &d_out).into_tensors(),
+        None => {
+            let [_, i, j] = poses.frames;
+            let fp = state.frame_poses.as_ref();
+            vec![fp.map_or_else(Vec::new, |fp| {
+                fp.grad([i, j], setup.setup.reference, &d_out)
+            })]
+        }
+    };
     if !pose_grads.iter().all(|t| finite(t)) || !finite(&d_out) {
         return Err(diverged("the pose-net gradient"));
     }
@@ -189,12 +197,16 @@ fn loss_system(
     }
     let state = &mut trainer.0;
     let lr = state.coarse_adam.first().map_or(0.0, |a| a.lr());
-    for ((p, a), gr) in pose_net_params(&mut state.pose_net)
-        .into_iter()
-        .zip(&mut state.pose_adam)
-        .zip(&pose_grads)
-    {
-        a.step(p, gr);
+    if let Some(fp) = &mut state.frame_poses {
+        fp.adam.step(&mut fp.params, &pose_grads[0]);
+    } else {
+        for ((p, a), gr) in pose_net_params(&mut state.pose_net)
+            .into_iter()
+            .zip(&mut state.pose_adam)
+            .zip(&pose_grads)
+        {
+            a.step(p, gr);
+        }
     }
     for ((p, a), gr) in state
         .coarse

@@ -187,7 +187,7 @@ pub fn evaluate(
     test_views: bool,
 ) -> Evaluation {
     let s = &setup.setup;
-    let poses = current_poses(&state.pose_net, s);
+    let poses = current_poses(state, s);
     let mut m = Metrics {
         step: state.step,
         ..Metrics::default()
@@ -206,10 +206,13 @@ pub fn evaluate(
                     .clamp(-1.0, 1.0)
                     .acos()
                     .to_degrees();
+                let (axis, a) =
+                    glam::DQuat::from_mat3(&(rel.matrix3.transpose() * e.matrix3)).to_axis_angle();
                 log::debug!(
-                    "camera {k}: centre {:.3} (reference frame: {:.3}), rotation differs by {angle:.2} deg",
+                    "camera {k}: centre {:.3} (reference frame: {:.3}), rotation differs by {angle:.2} deg (rotation vector {:.2} deg)",
                     e.translation,
-                    rel.translation
+                    rel.translation,
+                    axis * a.to_degrees()
                 );
             }
         }

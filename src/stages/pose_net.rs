@@ -36,6 +36,11 @@ pub struct PoseNetConfig {
     pub init: Init,
     /// Scale of the network's outputs (the paper's code: 0.01).
     pub output_scale: f32,
+    /// What represents the poses: `cnn` (the paper's pose net, default) or `per_frame` (free
+    /// parameters per frame, as BARF has them: an ablation of the network).
+    pub kind: PoseModel,
+    /// `per_frame`: the start is uniform in +-`spread` for every value (t and Euler radians).
+    pub spread: f32,
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
     /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses.
     pub known_poses: bool,
@@ -50,9 +55,22 @@ impl Default for PoseNetConfig {
             log_every: 10,
             init: Init::He,
             output_scale: crate::nn::pose_net::OUTPUT_SCALE,
+            kind: PoseModel::Cnn,
+            spread: 0.01,
             known_poses: false,
         }
     }
+}
+
+/// What represents the poses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseModel {
+    /// The paper's CNN on the stacked triplet.
+    #[default]
+    Cnn,
+    /// Six free parameters per frame, from a small random start.
+    PerFrame,
 }
 
 impl PoseNetConfig {
@@ -83,6 +101,12 @@ impl PoseNetConfig {
                 "must be a finite number > 0".into(),
             ));
         }
+        if !(self.spread.is_finite() && self.spread >= 0.0) {
+            return Err((
+                "pose_net.spread".into(),
+                "must be a finite number >= 0".into(),
+            ));
+        }
         if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
             return Err(("pose_net.decay_rate".into(), "must be in (0, 1]".into()));
         }
@@ -97,14 +121,15 @@ pub struct PredictedPoses {
     pub frames: [usize; 3],
     /// Index into the training triplets.
     pub triplet: usize,
-    /// The anchor's world_from_camera (a constant).
+    /// What the two relative poses are composed onto, a constant: the anchor's
+    /// world_from_camera (the identity for per-frame poses, which are absolute).
     pub anchor: Affine3A,
-    /// The pose net's two relative poses.
+    /// The two relative poses.
     pub rel: [Pose6; 2],
     /// world_from_camera of the three frames.
     pub world_from_camera: [Affine3A; 3],
-    /// For the backward pass.
-    pub cache: PoseNetCache,
+    /// For the pose net's backward pass (`None` for per-frame poses).
+    pub cache: Option<PoseNetCache>,
 }
 
 fn frame_transform(
@@ -158,9 +183,23 @@ fn pose_net_system(
     let state = &mut trainer.0;
     let triplet = state.rng.below(s.train_triplets.len());
     let frames = s.train_triplets[triplet].frames;
-    let anchor = state.anchor_pose(frames[0], s.reference);
-    let (rel, cache) = predict(&state.pose_net, &s.images, frames);
-    let mut world_from_camera = [anchor, compose(&anchor, rel[0]), compose(&anchor, rel[1])];
+    let (anchor, rel, cache, anchor_pose) = match &state.frame_poses {
+        Some(fp) => {
+            let own = compose(&Affine3A::IDENTITY, fp.pose(frames[0]));
+            let rel = [fp.pose(frames[1]), fp.pose(frames[2])];
+            (Affine3A::IDENTITY, rel, None, own)
+        }
+        None => {
+            let anchor = state.anchor_pose(frames[0], s.reference);
+            let (rel, cache) = predict(&state.pose_net, &s.images, frames);
+            (anchor, rel, Some(cache), anchor)
+        }
+    };
+    let mut world_from_camera = [
+        anchor_pose,
+        compose(&anchor, rel[0]),
+        compose(&anchor, rel[1]),
+    ];
     if cfg.known_poses {
         let known = |k: usize| -> Option<Affine3A> {
             let refs = reference.as_ref()?;

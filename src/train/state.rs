@@ -66,6 +66,54 @@ pub struct TrainState {
     pub fine_adam: Vec<Adam>,
     /// Per frame, its last predicted world_from_camera (3x4, row-major), which anchors use.
     pub poses: Vec<Option<[f32; 12]>>,
+    /// With `pose_net.kind = "per_frame"`: each frame's own pose parameters, used instead of
+    /// the pose net.
+    #[serde(default)]
+    pub frame_poses: Option<FramePoses>,
+}
+
+/// Free pose parameters per frame (t, Euler) in the reference camera's frame, as BARF
+/// optimises them, with their Adam state.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct FramePoses {
+    /// Six values per frame.
+    pub params: Vec<f32>,
+    /// Adam over all of them.
+    pub adam: Adam,
+}
+
+impl FramePoses {
+    /// Small seeded random poses (uniform in +-`spread` for every value), the reference's zero.
+    pub fn new(frames: usize, reference: usize, spread: f32, seed: u64, adam: AdamConfig) -> Self {
+        let mut rng = SplitMix64::new(seed ^ 0xfa3e);
+        let mut params: Vec<f32> = (0..6 * frames)
+            .map(|_| (2.0 * rng.unit() - 1.0) * spread)
+            .collect();
+        params[6 * reference..6 * reference + 6].fill(0.0);
+        Self {
+            adam: Adam::new(adam, params.len()),
+            params,
+        }
+    }
+
+    /// Frame `k`'s pose.
+    pub fn pose(&self, k: usize) -> Pose6 {
+        Pose6::from_slice(&self.params[6 * k..6 * k + 6])
+    }
+
+    /// The parameters' gradient from `d_out`: `dL/d(t, Euler)` of `frames[0]`, then of
+    /// `frames[1]`. The reference's pose stays fixed.
+    pub fn grad(&self, frames: [usize; 2], reference: usize, d_out: &[f32; 12]) -> Vec<f32> {
+        let mut g = vec![0.0; self.params.len()];
+        for (v, k) in frames.into_iter().enumerate() {
+            if k != reference {
+                for (a, b) in g[6 * k..6 * k + 6].iter_mut().zip(&d_out[6 * v..6 * v + 6]) {
+                    *a += b;
+                }
+            }
+        }
+        g
+    }
 }
 
 /// A pose-net tensor list: each layer's weight then bias.
@@ -124,6 +172,7 @@ impl TrainState {
             coarse_adam: ca,
             fine_adam: fa,
             poses: vec![None; frames],
+            frame_poses: None,
         }
     }
 
@@ -170,11 +219,20 @@ pub fn predict(
 }
 
 /// Every camera's current world_from_camera from fresh pose-net passes along
-/// [`Setup::pose_order`] (the reference is the identity; an uncovered frame is `None`).
-pub fn current_poses(net: &PoseNet, setup: &Setup) -> Vec<Option<Affine3A>> {
+/// [`Setup::pose_order`], or from the per-frame parameters (the reference is the identity; an
+/// uncovered frame, and with per-frame poses a test view, is `None`).
+pub fn current_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>> {
     let mut poses = vec![None; setup.images.len()];
     poses[setup.reference] = Some(Affine3A::IDENTITY);
+    let net = &state.pose_net;
     for (frame, t) in &setup.pose_order {
+        if let Some(fp) = &state.frame_poses {
+            // Per-frame poses of test views never move from their start: no pose.
+            if !setup.is_test[*frame] {
+                poses[*frame] = Some(compose(&Affine3A::IDENTITY, fp.pose(*frame)));
+            }
+            continue;
+        }
         let Some(anchor) = poses[t.frames[0]] else {
             continue;
         };
@@ -189,6 +247,27 @@ pub fn current_poses(net: &PoseNet, setup: &Setup) -> Vec<Option<Affine3A>> {
 mod tests {
     use super::*;
     use glam::Vec3;
+
+    /// Per-frame poses: a random start that leaves the reference at the identity, and each
+    /// view's gradient reaching its own six parameters only.
+    #[test]
+    fn frame_poses_start_random_and_route_gradients_to_their_frames() {
+        let fp = FramePoses::new(4, 2, 0.01, 7, AdamConfig::default());
+        assert_eq!(fp.pose(2).to_array(), [0.0; 6]);
+        for k in [0, 1, 3] {
+            let p = fp.pose(k).to_array();
+            assert!(p.iter().all(|v| v.abs() <= 0.01) && p.iter().any(|v| *v != 0.0));
+        }
+        let d: [f32; 12] = std::array::from_fn(|i| i as f32 + 1.0);
+        let g = fp.grad([3, 0], 2, &d);
+        assert_eq!(&g[18..24], &d[0..6]);
+        assert_eq!(&g[0..6], &d[6..12]);
+        assert!(g[6..18].iter().all(|v| *v == 0.0));
+        // The reference's pose never moves.
+        let g = fp.grad([2, 1], 2, &d);
+        assert!(g[12..18].iter().all(|v| *v == 0.0));
+        assert_eq!(&g[6..12], &d[6..12]);
+    }
 
     /// The pose net with Adam fits one triplet's target poses: the optimiser wiring
     /// (tensor order, gradients, steps) works, and how fast the outputs can move.

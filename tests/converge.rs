@@ -19,8 +19,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{run_ok, temp_dir};
-use glam::DAffine3;
-use sanerf::geom::sim3::trajectory_error;
+use sanerf::geom::affine_f64;
+use sanerf::geom::sim3::{rotation_angle_deg, trajectory_error};
 use sanerf::runner::load_run;
 use sanerf::synth::{Scene, SceneSpec};
 use sanerf::train::state::current_poses;
@@ -100,11 +100,9 @@ fn errors(run: &Path) -> Errors {
     let (mut reference, mut estimate, mut angles) = (Vec::new(), Vec::new(), Vec::new());
     for (k, pose) in poses.iter().enumerate() {
         let p = pose.unwrap();
-        let e = DAffine3::from_cols_array(&p.to_cols_array().map(f64::from));
+        let e = affine_f64(&p);
         let r = r0.inverse() * truth[k];
-        let rot = (r.matrix3.transpose() * e.matrix3).to_cols_array();
-        let cos = ((rot[0] + rot[4] + rot[8] - 1.0) / 2.0).clamp(-1.0, 1.0);
-        angles.push(cos.acos().to_degrees());
+        angles.push(rotation_angle_deg(&(r.matrix3.transpose() * e.matrix3)));
         reference.push(r);
         estimate.push(e);
     }

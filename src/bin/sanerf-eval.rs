@@ -10,7 +10,8 @@ use clap::Parser;
 use glam::{Affine3A, DAffine3, DVec3};
 use sanerf::formats::export::parse_tum;
 use sanerf::formats::{SceneFormat, read_scene};
-use sanerf::geom::sim3::{relative_pose_error, trajectory_error};
+use sanerf::geom::affine_f64;
+use sanerf::geom::sim3::pose_errors;
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
@@ -167,10 +168,6 @@ fn reference_poses(
     Ok((refs, label))
 }
 
-fn daffine(a: &Affine3A) -> DAffine3 {
-    DAffine3::from_cols_array(&a.to_cols_array().map(f64::from))
-}
-
 /// Pose errors of `poses` against `refs` (row fields and per-camera errors).
 fn pose_row(
     label: &str,
@@ -178,43 +175,38 @@ fn pose_row(
     refs: &[Option<DAffine3>],
     is_test: &[bool],
 ) -> (Row, Vec<(usize, f64, f64)>) {
-    let pairs: Vec<(usize, DAffine3, DAffine3)> = poses
-        .iter()
-        .enumerate()
-        .filter_map(|(k, p)| Some((k, refs.get(k).copied().flatten()?, daffine(p.as_ref()?))))
-        .collect();
-    let (r, e): (Vec<DAffine3>, Vec<DAffine3>) = pairs.iter().map(|(_, r, e)| (*r, *e)).unzip();
+    let estimate: Vec<Option<DAffine3>> =
+        poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
     let mut row = Row {
         poses: label.to_owned(),
         ..Row::default()
     };
     let mut per = Vec::new();
-    if let Some(te) = trajectory_error(&r, &e) {
-        row.ate_rmse = Some(te.ate_rmse);
-        row.ate_mean = Some(te.ate_mean);
-        let mut rots = te.rotation_error_deg.clone();
-        row.rot_err_mean_deg = Some(rots.iter().sum::<f64>() / rots.len().max(1) as f64);
-        rots.sort_by(f64::total_cmp);
-        row.rot_err_median_deg = rots.get(rots.len() / 2).copied();
-        let (mut tp, mut tr, mut n) = (0.0, 0.0, 0);
-        for ((k, rp, ep), rot) in pairs.iter().zip(&te.rotation_error_deg) {
-            let pos = te
-                .alignment
-                .transform_point(ep.translation)
-                .distance(rp.translation);
-            per.push((*k, pos, *rot));
-            if is_test[*k] {
-                tp += pos;
-                tr += rot;
-                n += 1;
-            }
-        }
-        if n > 0 {
-            row.test_pos_err_mean = Some(tp / f64::from(n));
-            row.test_rot_err_mean_deg = Some(tr / f64::from(n));
+    let Some(pe) = pose_errors(refs, &estimate) else {
+        return (row, per);
+    };
+    let te = &pe.trajectory;
+    row.ate_rmse = Some(te.ate_rmse);
+    row.ate_mean = Some(te.ate_mean);
+    let mut rots = te.rotation_error_deg.clone();
+    row.rot_err_mean_deg = Some(rots.iter().sum::<f64>() / rots.len().max(1) as f64);
+    rots.sort_by(f64::total_cmp);
+    row.rot_err_median_deg = rots.get(rots.len() / 2).copied();
+    let (mut tp, mut tr, mut n) = (0.0, 0.0, 0);
+    for (i, k) in pe.cameras.iter().enumerate() {
+        let (pos, rot) = (pe.position_error[i], te.rotation_error_deg[i]);
+        per.push((*k, pos, rot));
+        if is_test[*k] {
+            tp += pos;
+            tr += rot;
+            n += 1;
         }
     }
-    if let Some(rpe) = relative_pose_error(&r, &e) {
+    if n > 0 {
+        row.test_pos_err_mean = Some(tp / f64::from(n));
+        row.test_rot_err_mean_deg = Some(tr / f64::from(n));
+    }
+    if let Some(rpe) = &pe.relative {
         row.rpe_t_rmse = Some(rpe.translation_rmse);
         row.rpe_rot_mean_deg = Some(rpe.rotation_mean_deg);
     }

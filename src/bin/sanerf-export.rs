@@ -80,7 +80,7 @@ fn export(args: &Args) -> anyhow::Result<PathBuf> {
         views.push(View {
             name: run.names[k].clone(),
             camera: cams[k].clone(),
-            world_from_camera: DAffine3::from_cols_array(&p.to_cols_array().map(f64::from)),
+            world_from_camera: sanerf::geom::affine_f64(p),
         });
         indices.push(k);
     }

@@ -75,6 +75,11 @@ impl Pinhole {
     }
 }
 
+/// An f32 pose (training's) in f64 (evaluation's).
+pub fn affine_f64(a: &glam::Affine3A) -> DAffine3 {
+    DAffine3::from_cols_array(&a.to_cols_array().map(f64::from))
+}
+
 /// `world_from_camera` from a row-major 3x4 `[R | t]`.
 pub fn affine_from_rows(rows: &[[f64; 4]; 3]) -> DAffine3 {
     let [r0, r1, r2] = rows;

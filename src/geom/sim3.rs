@@ -96,12 +96,7 @@ pub fn trajectory_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Option
     let rotation_error_deg = reference
         .iter()
         .zip(estimate)
-        .map(|(r, e)| {
-            let delta = r.matrix3.transpose() * alignment.rotation * e.matrix3;
-            let cos =
-                ((delta.x_axis.x + delta.y_axis.y + delta.z_axis.z - 1.0) / 2.0).clamp(-1.0, 1.0);
-            cos.acos().to_degrees()
-        })
+        .map(|(r, e)| rotation_angle_deg(&(r.matrix3.transpose() * alignment.rotation * e.matrix3)))
         .collect();
     Some(TrajectoryError {
         alignment,
@@ -123,7 +118,8 @@ pub struct RelativeError {
     pub rotation_mean_deg: f64,
 }
 
-fn angle_deg(m: &DMat3) -> f64 {
+/// The angle of rotation `m`, degrees.
+pub fn rotation_angle_deg(m: &DMat3) -> f64 {
     ((m.x_axis.x + m.y_axis.y + m.z_axis.z - 1.0) / 2.0)
         .clamp(-1.0, 1.0)
         .acos()
@@ -144,7 +140,7 @@ pub fn relative_pose_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Opt
         let rel = |p: &[DAffine3]| p[i].inverse() * p[i + 1];
         let (a, b) = (rel(reference), rel(estimate));
         t2 += (a.translation - s * b.translation).length_squared();
-        r += angle_deg(&(a.matrix3.transpose() * b.matrix3));
+        r += rotation_angle_deg(&(a.matrix3.transpose() * b.matrix3));
     }
     let m = (n - 1) as f64;
     Some(RelativeError {
@@ -153,10 +149,119 @@ pub fn relative_pose_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Opt
     })
 }
 
+/// Every pose error of a set of cameras against reference poses, over the cameras that have
+/// both (the evaluation protocol's table, DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseErrors {
+    /// The cameras that have both poses, in index order.
+    pub cameras: Vec<usize>,
+    /// ATE, alignment and rotation errors over [`Self::cameras`].
+    pub trajectory: TrajectoryError,
+    /// Per camera of [`Self::cameras`], the aligned centre's distance to the reference's.
+    pub position_error: Vec<f64>,
+    /// Per camera of [`Self::cameras`], the aligned estimate.
+    pub aligned: Vec<DAffine3>,
+    /// RPE over consecutive cameras of [`Self::cameras`].
+    pub relative: Option<RelativeError>,
+}
+
+/// The [`PoseErrors`] of `estimate` against `reference` (camera by camera; `None` where a
+/// camera has no pose); `None` when they cannot be aligned.
+pub fn pose_errors(
+    reference: &[Option<DAffine3>],
+    estimate: &[Option<DAffine3>],
+) -> Option<PoseErrors> {
+    let (mut cameras, mut r, mut e) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, (rp, ep)) in reference.iter().zip(estimate).enumerate() {
+        if let (Some(rp), Some(ep)) = (rp, ep) {
+            cameras.push(k);
+            r.push(*rp);
+            e.push(*ep);
+        }
+    }
+    let trajectory = trajectory_error(&r, &e)?;
+    let a = &trajectory.alignment;
+    let aligned: Vec<DAffine3> = e
+        .iter()
+        .map(|p| {
+            DAffine3::from_mat3_translation(
+                a.rotation * p.matrix3,
+                a.transform_point(p.translation),
+            )
+        })
+        .collect();
+    let position_error = aligned
+        .iter()
+        .zip(&r)
+        .map(|(p, rp)| p.translation.distance(rp.translation))
+        .collect();
+    Some(PoseErrors {
+        cameras,
+        relative: relative_pose_error(&r, &e),
+        trajectory,
+        position_error,
+        aligned,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use glam::DQuat;
+
+    /// A similar copy of the reference, with a camera missing on each side: only the cameras
+    /// with both poses count, and every error is zero.
+    #[test]
+    fn pose_errors_match_cameras_and_vanish_for_a_similar_copy() {
+        let sim = Sim3 {
+            scale: 0.3,
+            rotation: DMat3::from_quat(DQuat::from_euler(glam::EulerRot::XYZ, 0.2, -0.4, 1.0)),
+            translation: DVec3::new(1.0, -2.0, 0.5),
+        };
+        let reference: Vec<Option<DAffine3>> = (0..6)
+            .map(|i| {
+                let t = f64::from(i);
+                let rot = DQuat::from_euler(glam::EulerRot::YXZ, 0.1 * t, 0.05 * t, 0.0);
+                Some(DAffine3::from_rotation_translation(
+                    rot,
+                    DVec3::new(t, 0.3 * t * t, 0.1 * t),
+                ))
+            })
+            .collect();
+        // estimate = sim^-1 applied to the reference.
+        let inv_rot = sim.rotation.transpose();
+        let mut estimate: Vec<Option<DAffine3>> = reference
+            .iter()
+            .map(|p| {
+                p.map(|p| {
+                    DAffine3::from_mat3_translation(
+                        inv_rot * p.matrix3,
+                        inv_rot * (p.translation - sim.translation) / sim.scale,
+                    )
+                })
+            })
+            .collect();
+        let mut reference = reference;
+        reference[1] = None;
+        estimate[4] = None;
+        let pe = pose_errors(&reference, &estimate).unwrap_or_else(|| panic!("no alignment"));
+        assert_eq!(pe.cameras, vec![0, 2, 3, 5]);
+        assert!(pe.trajectory.ate_rmse < 1e-9, "{pe:?}");
+        assert!(pe.position_error.iter().all(|e| *e < 1e-9), "{pe:?}");
+        assert!(
+            pe.trajectory.rotation_error_deg.iter().all(|e| *e < 1e-5),
+            "{pe:?}"
+        );
+        let rpe = pe.relative.unwrap_or_else(|| panic!("no RPE"));
+        assert!(
+            rpe.translation_rmse < 1e-9 && rpe.rotation_mean_deg < 1e-5,
+            "{rpe:?}"
+        );
+        for (a, k) in pe.aligned.iter().zip(&pe.cameras) {
+            let r = reference[*k].unwrap_or_else(|| panic!("matched"));
+            assert!((a.translation - r.translation).length() < 1e-9);
+        }
+    }
 
     #[test]
     fn recovers_a_known_similarity_exactly() {

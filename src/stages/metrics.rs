@@ -25,7 +25,8 @@ use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
 use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
-use crate::geom::sim3::{relative_pose_error, trajectory_error};
+use crate::geom::affine_f64;
+use crate::geom::sim3::{pose_errors, rotation_angle_deg};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
 use crate::train::state::{TrainState, current_poses};
@@ -136,10 +137,6 @@ pub fn load_checkpoint(path: &std::path::Path) -> Result<(TrainState, String), S
     Ok((s, hash))
 }
 
-fn daffine(a: &Affine3A) -> DAffine3 {
-    DAffine3::from_cols_array(&a.to_cols_array().map(f64::from))
-}
-
 /// `poses` as foxglove.PosesInFrame in the reference camera's frame (identity where a
 /// camera has none), in camera-index order.
 pub fn poses_in_frame(poses: &[Option<Affine3A>]) -> foxglove::messages::PosesInFrame {
@@ -200,12 +197,8 @@ pub fn evaluate(
         for (k, p) in poses.iter().enumerate() {
             if let (Some(p), Some(Some(rk))) = (p, refs.0.get(k)) {
                 let rel = r0.inverse() * *rk;
-                let e = daffine(p);
-                let rot = (rel.matrix3.transpose() * e.matrix3).to_cols_array();
-                let angle = ((rot[0] + rot[4] + rot[8] - 1.0) / 2.0)
-                    .clamp(-1.0, 1.0)
-                    .acos()
-                    .to_degrees();
+                let e = affine_f64(p);
+                let angle = rotation_angle_deg(&(rel.matrix3.transpose() * e.matrix3));
                 let (axis, a) =
                     glam::DQuat::from_mat3(&(rel.matrix3.transpose() * e.matrix3)).to_axis_angle();
                 log::debug!(
@@ -218,30 +211,30 @@ pub fn evaluate(
         }
     }
     if let Some(refs) = reference {
-        let pairs: Vec<(usize, DAffine3, DAffine3)> = poses
-            .iter()
-            .enumerate()
-            .filter_map(|(k, p)| Some((k, (*refs.0.get(k)?)?, daffine(&(*p)?))))
-            .collect();
-        let (r, e): (Vec<DAffine3>, Vec<DAffine3>) = pairs.iter().map(|(_, r, e)| (*r, *e)).unzip();
-        if let Some(te) = trajectory_error(&r, &e) {
+        let estimate: Vec<Option<DAffine3>> =
+            poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
+        if let Some(pe) = pose_errors(&refs.0, &estimate) {
+            let te = &pe.trajectory;
             m.ate = Some(te.ate_rmse);
             m.rot_err_deg = Some(
                 te.rotation_error_deg.iter().sum::<f64>()
                     / te.rotation_error_deg.len().max(1) as f64,
             );
-            if let Some(rpe) = relative_pose_error(&r, &e) {
+            if let Some(rpe) = &pe.relative {
                 m.rpe_t = Some(rpe.translation_rmse);
                 m.rpe_rot_deg = Some(rpe.rotation_mean_deg);
             }
-            let centres: Vec<DVec3> = r.iter().map(|p| p.translation).collect();
+            let centres: Vec<DVec3> = pe
+                .cameras
+                .iter()
+                .filter_map(|k| refs.0[*k].map(|p| p.translation))
+                .collect();
             m.path_extent = Some(
                 centres
                     .iter()
                     .flat_map(|a| centres.iter().map(move |b| a.distance(*b)))
                     .fold(0.0, f64::max),
             );
-            let a = &te.alignment;
             let n = s.images.len();
             let mut errors = CameraErrors {
                 step: state.step,
@@ -249,14 +242,11 @@ pub fn evaluate(
                 position_error: vec![f64::NAN; n],
                 rotation_error_deg: vec![f64::NAN; n],
             };
-            let mut out = Vec::new();
-            for ((k, rp, ep), rot) in pairs.iter().zip(&te.rotation_error_deg) {
-                let c = a.transform_point(ep.translation);
-                errors.position_error[*k] = c.distance(rp.translation);
-                errors.rotation_error_deg[*k] = *rot;
-                out.push(DAffine3::from_mat3_translation(a.rotation * ep.matrix3, c));
+            for (i, k) in pe.cameras.iter().enumerate() {
+                errors.position_error[*k] = pe.position_error[i];
+                errors.rotation_error_deg[*k] = te.rotation_error_deg[i];
             }
-            aligned = Some((out, errors));
+            aligned = Some((pe.aligned, errors));
         }
     }
     if test_views {

@@ -53,6 +53,16 @@ fn bad_configs_fail_cleanly() {
             args(p("c1", good_scene, "\n[pose_net]\nlr = 0.0"), &[]),
         ),
         c(
+            "unknown pose model",
+            "pipeline.toml:8: unknown variant `mlp`".into(),
+            args(p("c3k", good_scene, "\n[pose_net]\nkind = \"mlp\""), &[]),
+        ),
+        c(
+            "negative per-frame spread",
+            "pose_net.spread".into(),
+            args(p("c4s", good_scene, "\n[pose_net]\nspread = -0.1"), &[]),
+        ),
+        c(
             "no rays per image",
             "ray_batch.rays_per_image".into(),
             args(

@@ -12,6 +12,10 @@
 //! - the Sim(3) ATE of the camera centres is at most 2 % of the camera path's extent;
 //! - the mean rotation error is at most 2.5 degrees. This is short of the 1 degree: the
 //!   cameras keep a toe-in rotation that stands in for part of their baseline (see the README).
+//!
+//! The run is deterministic (seed 0: ATE 1.48 %, rotation 1.33 degrees). Other seeds of the
+//! same schedule, measured once each: seed 1 gives 3.5 % and 0.63 degrees (it fails the ATE
+//! bound), seed 2 gives 1.3 % and 1.43 degrees.
 #![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
 
 mod common;

@@ -24,7 +24,7 @@ use std::path::{Path, PathBuf};
 
 use common::{run_ok, temp_dir};
 use sanerf::geom::affine_f64;
-use sanerf::geom::sim3::{rotation_angle_deg, trajectory_error};
+use sanerf::geom::sim3::{path_extent, rotation_angle_deg, trajectory_error};
 use sanerf::runner::load_run;
 use sanerf::synth::{Scene, SceneSpec};
 use sanerf::train::state::current_poses;
@@ -110,14 +110,8 @@ fn errors(run: &Path) -> Errors {
         reference.push(r);
         estimate.push(e);
     }
-    let extent = reference
-        .iter()
-        .flat_map(|a| {
-            reference
-                .iter()
-                .map(|b| a.translation.distance(b.translation))
-        })
-        .fold(0.0, f64::max);
+    let centres: Vec<_> = reference.iter().map(|p| p.translation).collect();
+    let extent = path_extent(&centres);
     let te = trajectory_error(&reference, &estimate).unwrap();
     let e = Errors {
         ate_ratio: te.ate_rmse / extent,

@@ -11,7 +11,7 @@ use glam::{Affine3A, DAffine3, DVec3};
 use sanerf::formats::export::parse_tum;
 use sanerf::formats::{SceneFormat, read_scene};
 use sanerf::geom::affine_f64;
-use sanerf::geom::sim3::pose_errors;
+use sanerf::geom::sim3::{path_extent, pose_errors};
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
@@ -229,10 +229,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
         );
     }
     let centres: Vec<DVec3> = refs.iter().flatten().map(|p| p.translation).collect();
-    let path_extent = centres
-        .iter()
-        .flat_map(|a| centres.iter().map(move |b| a.distance(*b)))
-        .fold(0.0, f64::max);
+    let path_extent = path_extent(&centres);
     let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
     let field = fields(&run.state);
     let test: Vec<usize> = (0..s.images.len())

@@ -149,6 +149,14 @@ pub fn relative_pose_error(reference: &[DAffine3], estimate: &[DAffine3]) -> Opt
     })
 }
 
+/// The camera path's extent: the largest distance between two of `centres`.
+pub fn path_extent(centres: &[DVec3]) -> f64 {
+    centres
+        .iter()
+        .flat_map(|a| centres.iter().map(move |b| a.distance(*b)))
+        .fold(0.0, f64::max)
+}
+
 /// Every pose error of a set of cameras against reference poses, over the cameras that have
 /// both (the evaluation protocol's table, DESIGN.md §4).
 #[derive(Debug, Clone, PartialEq)]

@@ -26,7 +26,7 @@ use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
 use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
 use crate::geom::affine_f64;
-use crate::geom::sim3::{pose_errors, rotation_angle_deg};
+use crate::geom::sim3::{path_extent, pose_errors, rotation_angle_deg};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
 use crate::train::state::{TrainState, current_poses};
@@ -198,9 +198,9 @@ pub fn evaluate(
             if let (Some(p), Some(Some(rk))) = (p, refs.0.get(k)) {
                 let rel = r0.inverse() * *rk;
                 let e = affine_f64(p);
-                let angle = rotation_angle_deg(&(rel.matrix3.transpose() * e.matrix3));
-                let (axis, a) =
-                    glam::DQuat::from_mat3(&(rel.matrix3.transpose() * e.matrix3)).to_axis_angle();
+                let delta = rel.matrix3.transpose() * e.matrix3;
+                let angle = rotation_angle_deg(&delta);
+                let (axis, a) = glam::DQuat::from_mat3(&delta).to_axis_angle();
                 log::debug!(
                     "camera {k}: centre {:.3} (reference frame: {:.3}), rotation differs by {angle:.2} deg (rotation vector {:.2} deg)",
                     e.translation,
@@ -229,12 +229,7 @@ pub fn evaluate(
                 .iter()
                 .filter_map(|k| refs.0[*k].map(|p| p.translation))
                 .collect();
-            m.path_extent = Some(
-                centres
-                    .iter()
-                    .flat_map(|a| centres.iter().map(move |b| a.distance(*b)))
-                    .fold(0.0, f64::max),
-            );
+            m.path_extent = Some(path_extent(&centres));
             let n = s.images.len();
             let mut errors = CameraErrors {
                 step: state.step,

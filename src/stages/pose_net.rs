@@ -185,7 +185,7 @@ fn pose_net_system(
     let frames = s.train_triplets[triplet].frames;
     let (anchor, rel, cache, anchor_pose) = match &state.frame_poses {
         Some(fp) => {
-            let own = compose(&Affine3A::IDENTITY, fp.pose(frames[0]));
+            let own = fp.pose(frames[0]).affine();
             let rel = [fp.pose(frames[1]), fp.pose(frames[2])];
             (Affine3A::IDENTITY, rel, None, own)
         }

@@ -224,19 +224,20 @@ pub fn predict(
 pub fn current_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>> {
     let mut poses = vec![None; setup.images.len()];
     poses[setup.reference] = Some(Affine3A::IDENTITY);
-    let net = &state.pose_net;
-    for (frame, t) in &setup.pose_order {
-        if let Some(fp) = &state.frame_poses {
-            // Per-frame poses of test views never move from their start: no pose.
+    if let Some(fp) = &state.frame_poses {
+        // Per-frame poses of test views never move from their start: no pose.
+        for (frame, _) in &setup.pose_order {
             if !setup.is_test[*frame] {
-                poses[*frame] = Some(compose(&Affine3A::IDENTITY, fp.pose(*frame)));
+                poses[*frame] = Some(fp.pose(*frame).affine());
             }
-            continue;
         }
+        return poses;
+    }
+    for (frame, t) in &setup.pose_order {
         let Some(anchor) = poses[t.frames[0]] else {
             continue;
         };
-        let (rel, _) = predict(net, &setup.images, t.frames);
+        let (rel, _) = predict(&state.pose_net, &setup.images, t.frames);
         let k = usize::from(t.frames[2] == *frame);
         poses[*frame] = Some(compose(&anchor, rel[k]));
     }

@@ -11,7 +11,9 @@
 //! What is asserted, measured in the reference camera's frame (the run's world frame):
 //! - the Sim(3) ATE of the camera centres is at most 2 % of the camera path's extent;
 //! - the mean rotation error is at most 2.5 degrees. This is short of the 1 degree: the
-//!   cameras keep a toe-in rotation that stands in for part of their baseline (see the README).
+//!   cameras keep a toe-in rotation that stands in for part of their baseline (see the README);
+//! - each trained camera, registered afresh by PnP against the trained field (as test views are
+//!   under per-frame poses), lands within 0.5 degrees and 10 % of the path of its trained pose.
 //!
 //! The run is deterministic (seed 0: ATE 1.48 %, rotation 1.33 degrees). Other seeds of the
 //! same schedule, measured once each: seed 1 gives 3.5 % and 0.63 degrees (it fails the ATE
@@ -26,7 +28,9 @@ use common::{run_ok, temp_dir};
 use sanerf::geom::affine_f64;
 use sanerf::geom::sim3::{path_extent, rotation_angle_deg, trajectory_error};
 use sanerf::runner::load_run;
+use sanerf::stages::render::fields;
 use sanerf::synth::{Scene, SceneSpec};
+use sanerf::train::register::register_unposed;
 use sanerf::train::state::current_poses;
 
 /// The training schedule the assertions hold for.
@@ -121,6 +125,48 @@ fn errors(run: &Path) -> Errors {
     e
 }
 
+/// For each trained camera but the reference: its pose registered afresh by PnP against the
+/// trained field (as test views under per-frame poses are), compared with its trained pose.
+/// Returns the largest rotation difference (degrees) and centre distance over the path extent.
+fn registration_errors(run: &Path) -> (f64, f64) {
+    let loaded = load_run(run).unwrap();
+    let setup = &loaded.setup.setup;
+    let trained = current_poses(&loaded.state, setup);
+    let sampling = loaded
+        .pipeline
+        .file
+        .render
+        .sampling(loaded.setup.t_range, false);
+    let centres: Vec<_> = trained
+        .iter()
+        .flatten()
+        .map(|p| affine_f64(p).translation)
+        .collect();
+    let extent = path_extent(&centres);
+    let (mut rot, mut pos) = (0.0f64, 0.0f64);
+    for k in (0..trained.len()).filter(|k| *k != setup.reference) {
+        let mut poses = trained.clone();
+        poses[k] = None;
+        let out = register_unposed(fields(&loaded.state), setup, sampling, &mut poses);
+        let (frame, result) = &out[0];
+        let r = result
+            .as_ref()
+            .unwrap_or_else(|e| panic!("camera {frame}: {e}"));
+        let (a, b) = (affine_f64(&r.pose), affine_f64(&trained[k].unwrap()));
+        let angle = rotation_angle_deg(&(b.matrix3.transpose() * a.matrix3));
+        let d = (a.translation - b.translation).length() / extent;
+        eprintln!(
+            "camera {k}: registered with {} of {} matches inliers, {angle:.3} deg and {:.2} % of the path from its trained pose",
+            r.inliers,
+            r.matches,
+            100.0 * d
+        );
+        rot = rot.max(angle);
+        pos = pos.max(d);
+    }
+    (rot, pos)
+}
+
 #[test]
 fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
     let dir = temp_dir("converge");
@@ -135,6 +181,15 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
         e.rotation_deg <= 2.5,
         "mean rotation error {:.2} deg (at most 2.5)",
         e.rotation_deg
+    );
+
+    // Registration, which gives test views their poses, agrees with training (seed 0: up to
+    // 0.31 deg and 8.2 % of the trained path, from 15-37 matches of a 96x72 view).
+    let (rot, pos) = registration_errors(&run);
+    assert!(
+        rot <= 0.5 && pos <= 0.1,
+        "registration is up to {rot:.2} deg and {:.2} % of the path from the trained poses",
+        100.0 * pos
     );
 
     // The negative: the same start and schedule with the pose gradient cut (fewer steps: the

@@ -18,7 +18,7 @@ use sanerf::stages::ingest::ReferencePoses;
 use sanerf::stages::render::fields;
 use sanerf::train::eval::render_view;
 use sanerf::train::refine::{RefineConfig, refine_pose};
-use sanerf::train::state::current_poses;
+use sanerf::train::register::poses_with_registration;
 
 /// Evaluates a run against reference poses.
 ///
@@ -217,7 +217,9 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     let run = load_run(&args.run)?;
     let (refs, reference) = reference_poses(&run, args.reference.as_deref())?;
     let s = &run.setup.setup;
-    let poses = current_poses(&run.state, s);
+    let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
+    let field = fields(&run.state);
+    let poses = poses_with_registration(&run.state, field, s, sampling);
     let matched = poses
         .iter()
         .zip(&refs)
@@ -230,8 +232,6 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     }
     let centres: Vec<DVec3> = refs.iter().flatten().map(|p| p.translation).collect();
     let path_extent = path_extent(&centres);
-    let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
-    let field = fields(&run.state);
     let test: Vec<usize> = (0..s.images.len())
         .filter(|&k| s.is_test[k] && poses[k].is_some())
         .collect();

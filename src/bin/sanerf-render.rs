@@ -16,7 +16,7 @@ use sanerf::stages::Stage;
 use sanerf::stages::metrics::poses_in_frame;
 use sanerf::stages::render::fields;
 use sanerf::train::eval::render_view;
-use sanerf::train::state::current_poses;
+use sanerf::train::register::poses_with_registration;
 
 /// Which of the run's own views to render.
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,7 +115,7 @@ fn render(args: &Args) -> anyhow::Result<PathBuf> {
     let f = &run.pipeline.file;
     let sampling = f.render.sampling(run.setup.t_range, false);
     let field = fields(&run.state);
-    let poses = current_poses(&run.state, s);
+    let poses = poses_with_registration(&run.state, field, s, sampling);
     let meta = RunMetadata {
         config_toml: run.pipeline.to_toml(),
         config_hash: run.pipeline.hash(),

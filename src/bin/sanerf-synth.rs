@@ -28,6 +28,9 @@ struct Args {
     /// Largest camera rotation about each axis, degrees.
     #[arg(long, default_value_t = 2.0)]
     max_turn_deg: f64,
+    /// Depth of the nearest sphere's centre (the others follow 0.4 apart; the wall is at 6).
+    #[arg(long, default_value_t = 3.2)]
+    sphere_depth: f64,
     /// Seed of the textures.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -41,6 +44,7 @@ fn main() -> std::process::ExitCode {
         height: a.height,
         baseline: a.baseline,
         max_turn_deg: a.max_turn_deg,
+        sphere_depth: a.sphere_depth,
         seed: a.seed,
     });
     match scene.write(&a.dir) {

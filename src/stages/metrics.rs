@@ -29,7 +29,8 @@ use crate::geom::affine_f64;
 use crate::geom::sim3::{path_extent, pose_errors, rotation_angle_deg};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
-use crate::train::state::{TrainState, current_poses};
+use crate::train::register::poses_with_registration;
+use crate::train::state::TrainState;
 
 /// Config of `[metrics]`.
 #[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -184,7 +185,12 @@ pub fn evaluate(
     test_views: bool,
 ) -> Evaluation {
     let s = &setup.setup;
-    let poses = current_poses(state, s);
+    let poses = poses_with_registration(
+        state,
+        fields(state),
+        s,
+        render_cfg.sampling(setup.t_range, false),
+    );
     let mut m = Metrics {
         step: state.step,
         ..Metrics::default()

@@ -22,6 +22,8 @@ pub struct SceneSpec {
     pub baseline: f64,
     /// The largest camera rotation about each axis, degrees.
     pub max_turn_deg: f64,
+    /// Depth of the nearest sphere's centre (the others follow 0.4 apart; the wall is at 6).
+    pub sphere_depth: f64,
     /// The seed of the textures and the layout.
     pub seed: u64,
 }
@@ -34,6 +36,7 @@ impl Default for SceneSpec {
             height: 72,
             baseline: 0.4,
             max_turn_deg: 2.0,
+            sphere_depth: 3.2,
             seed: 1,
         }
     }
@@ -118,7 +121,11 @@ impl Scene {
             .map(|k| {
                 let a = k as f64 / 4.0 * std::f64::consts::TAU + 0.3;
                 Sphere {
-                    centre: DVec3::new(1.1 * a.cos(), 0.7 * a.sin(), 3.2 + 0.4 * k as f64),
+                    centre: DVec3::new(
+                        1.1 * a.cos(),
+                        0.7 * a.sin(),
+                        spec.sphere_depth + 0.4 * k as f64,
+                    ),
                     radius: 0.45 + 0.1 * f64::from(rng.unit()),
                     texture: Texture::new(&mut rng, 40, 6.3),
                 }

@@ -6,5 +6,6 @@ pub mod eval;
 pub mod loss;
 pub mod rays;
 pub mod refine;
+pub mod register;
 pub mod state;
 pub mod step;

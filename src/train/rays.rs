@@ -98,6 +98,28 @@ impl Space {
         }
     }
 
+    /// The world point of a point in the warped space: the inverse of NDC's point map
+    /// `(ax x / z, ay y / z, 1 - 2 near / z)`. `None` at or beyond infinity (`z' >= 1`).
+    pub fn unwarp_point(&self, p: Vec3) -> Option<Vec3> {
+        match *self {
+            Self::Metric => Some(p),
+            Self::Ndc {
+                fx,
+                fy,
+                width,
+                height,
+                near,
+            } => {
+                if p.z >= 1.0 - 1e-6 {
+                    return None;
+                }
+                let z = 2.0 * near / (1.0 - p.z);
+                let (ax, ay) = (2.0 * fx / width, 2.0 * fy / height);
+                Some(Vec3::new(p.x * z / ax, p.y * z / ay, z))
+            }
+        }
+    }
+
     /// Gradients with respect to the world ray from those of the warped one.
     pub fn unwarp_grad(&self, r: Ray, d_origin: Vec3, d_direction: Vec3) -> (Vec3, Vec3) {
         match *self {
@@ -202,6 +224,29 @@ mod tests {
         assert_eq!(img.bilinear(0.0, 0.0), Vec3::ZERO);
         assert!((img.bilinear(0.25, 0.5) - Vec3::splat(0.25)).length() < 1e-6);
         assert_eq!(img.bilinear(5.0, -3.0), Vec3::ONE);
+    }
+
+    /// Points along a warped ray map back onto the world ray, in order of depth; the warped
+    /// origin maps to the near plane, and `z' = 1` to no point.
+    #[test]
+    fn ndc_points_unwarp_onto_the_world_ray() {
+        let space = Space::ndc(&Pinhole::centred(50.0, 64, 48), 1.0);
+        let world = Ray {
+            origin: Vec3::new(0.2, -0.1, 0.05),
+            direction: Vec3::new(0.1, 0.05, 1.0),
+        };
+        let ndc = space.warp(world);
+        let mut last_z = 0.0;
+        for t in [0.0, 0.3, 0.6, 0.9, 0.99] {
+            let p = space.unwarp_point(ndc.origin + t * ndc.direction).unwrap();
+            let off_ray = (p - world.origin).cross(world.direction).length();
+            assert!(off_ray < 1e-4 * p.z, "t' {t}: {p} is {off_ray} off the ray");
+            assert!(p.z > last_z, "t' {t}: depth {} after {last_z}", p.z);
+            last_z = p.z;
+        }
+        let near = space.unwarp_point(ndc.origin).unwrap();
+        assert!((near.z - 1.0).abs() < 1e-5, "origin maps to z = {}", near.z);
+        assert_eq!(space.unwarp_point(ndc.origin + ndc.direction), None);
     }
 
     #[test]

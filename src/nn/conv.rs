@@ -28,7 +28,7 @@ pub struct Conv2d {
 /// Gradients of a [`Conv2d`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Conv2dGrad {
-    /// With respect to the input image.
+    /// With respect to the input image (empty when not asked for).
     pub input: Vec<f32>,
     /// With respect to the weights.
     pub weight: Vec<f32>,
@@ -50,38 +50,39 @@ impl Conv2d {
         )
     }
 
-    /// Calls `f(column index, image index)` for every pair of an im2col entry of the output
-    /// rows `rows` and the pixel of the `inputs x h x w` image it holds (entries in the zero
-    /// padding are skipped). Column indices count within those rows; image indices count
-    /// in a buffer holding only the input rows `window` of each channel, which must cover
-    /// every row those output rows read.
-    fn for_each_tap(
+    /// Calls `f(column, pixel, len)` for every run of im2col entries of the output rows `rows`
+    /// that hold pixels of the `inputs x h x w` image: entries `column..column + len` hold the
+    /// pixels `pixel, pixel + stride, ...` (entries in the zero padding are skipped). Column
+    /// indices count within those rows; pixel indices count in a buffer holding only the input
+    /// rows `window` of each channel, which must cover every row those output rows read.
+    fn for_each_run(
         &self,
         h: usize,
         w: usize,
         rows: std::ops::Range<usize>,
         window: std::ops::Range<usize>,
-        mut f: impl FnMut(usize, usize),
+        mut f: impl FnMut(usize, usize, usize),
     ) {
         let (_, ow) = self.output_size(h, w);
         let n = rows.len() * ow;
-        let (k, p, s) = (self.kernel, self.padding() as isize, self.stride);
-        for c in 0..self.inputs {
-            for ky in 0..k {
-                for kx in 0..k {
+        let (k, p, s) = (self.kernel, self.padding(), self.stride);
+        for kx in 0..k {
+            // The outputs whose tap kx lands inside the row: p <= ox * s + kx < w + p.
+            let first = p.saturating_sub(kx).div_ceil(s);
+            let end = (w + p).saturating_sub(kx).div_ceil(s).min(ow);
+            if first >= end {
+                continue;
+            }
+            let len = end - first;
+            for c in 0..self.inputs {
+                for ky in 0..k {
                     let row = (c * k + ky) * k + kx;
                     for (t, oy) in rows.clone().enumerate() {
-                        let iy = (oy * s + ky) as isize - p;
-                        if iy < 0 || iy >= h as isize {
+                        let Some(iy) = (oy * s + ky).checked_sub(p).filter(|iy| *iy < h) else {
                             continue;
-                        }
-                        let base = (c * window.len() + iy as usize - window.start) * w;
-                        for ox in 0..ow {
-                            let ix = (ox * s + kx) as isize - p;
-                            if ix >= 0 && ix < w as isize {
-                                f(row * n + t * ow + ox, base + ix as usize);
-                            }
-                        }
+                        };
+                        let base = (c * window.len() + iy - window.start) * w;
+                        f(row * n + t * ow + first, base + first * s + kx - p, len);
                     }
                 }
             }
@@ -92,7 +93,14 @@ impl Conv2d {
     fn im2col(&self, x: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
         let (_, ow) = self.output_size(h, w);
         let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * rows.len() * ow];
-        self.for_each_tap(h, w, rows, 0..h, |col, pixel| cols[col] = x[pixel]);
+        let s = self.stride;
+        self.for_each_run(h, w, rows, 0..h, |col, pixel, len| {
+            let src = x[pixel..].iter().step_by(s);
+            cols[col..col + len]
+                .iter_mut()
+                .zip(src)
+                .for_each(|(c, v)| *c = *v);
+        });
         cols
     }
 
@@ -149,8 +157,9 @@ impl Conv2d {
 
     /// Gradients from `dy` (`outputs x oh x ow`): `dW = dy cols^T`, `db = sum dy`,
     /// `dx = col2im(W^T dy)`. Per tile of output rows, in parallel; the tiles' `dW` and
-    /// `dx` are summed in tile order.
-    pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32]) -> Conv2dGrad {
+    /// `dx` are summed in tile order. With `input` false, `dx` is not formed (left empty):
+    /// a first layer's input is data.
+    pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32], input: bool) -> Conv2dGrad {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
         let (k, p, s) = (self.kernel, self.padding(), self.stride);
@@ -179,6 +188,9 @@ impl Conv2d {
                     0.0,
                     &mut weight,
                 );
+                if !input {
+                    return (weight, 0, Vec::new());
+                }
                 let mut dcols = vec![0.0; ckk * n];
                 gemm(
                     &self.weight,
@@ -197,21 +209,25 @@ impl Conv2d {
                 let last = ((rows.end - 1) * s + k - p).min(h);
                 let span = last - first;
                 let mut dx = vec![0.0; self.inputs * span * w];
-                self.for_each_tap(h, w, rows, first..last, |col, pixel| {
-                    dx[pixel] += dcols[col];
+                self.for_each_run(h, w, rows, first..last, |col, pixel, len| {
+                    let dst = dx[pixel..].iter_mut().step_by(s);
+                    dst.zip(&dcols[col..col + len]).for_each(|(d, g)| *d += g);
                 });
                 (weight, first, dx)
             })
             .collect();
         let mut weight = vec![0.0; self.outputs * ckk];
-        let mut input = vec![0.0; self.inputs * h * w];
+        let mut dx_all = vec![0.0; if input { self.inputs * h * w } else { 0 }];
         for (dw, first, dx) in parts {
             weight.iter_mut().zip(&dw).for_each(|(a, b)| *a += b);
+            if dx.is_empty() {
+                continue;
+            }
             let span = dx.len() / (self.inputs * w).max(1);
             for c in 0..self.inputs {
                 let src = &dx[c * span * w..(c + 1) * span * w];
                 let at = (c * h + first) * w;
-                input[at..at + span * w]
+                dx_all[at..at + span * w]
                     .iter_mut()
                     .zip(src)
                     .for_each(|(a, b)| *a += b);
@@ -219,7 +235,7 @@ impl Conv2d {
         }
         let bias = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
         Conv2dGrad {
-            input,
+            input: dx_all,
             weight,
             bias,
         }
@@ -298,6 +314,15 @@ mod tests {
             for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                 assert!((a - b).abs() < 1e-5, "k {k} [{i}]: {a} != {b}");
             }
+            // Images narrower than the padding: every tap row is clipped.
+            for (h, w) in [(2, 3), (1, 1), (3, 2)] {
+                let x = values(4, 2 * h * w);
+                let (got, want) = (c.forward(&x, h, w), direct(&c, &x, h, w));
+                assert_eq!(got.len(), want.len());
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!((a - b).abs() < 1e-5, "k {k} {h}x{w} [{i}]: {a} != {b}");
+                }
+            }
         }
     }
 
@@ -326,7 +351,14 @@ mod tests {
                 .map(|(y, g)| f64::from(*y) * f64::from(*g))
                 .sum()
         };
-        let g = c.backward(x, h, w, dy);
+        let g = c.backward(x, h, w, dy, true);
+        // Without the input's gradient, the parameters' gradients are the same bits.
+        let params_only = c.backward(x, h, w, dy, false);
+        assert!(params_only.input.is_empty());
+        assert_eq!(
+            (&params_only.weight, &params_only.bias),
+            (&g.weight, &g.bias)
+        );
         let fd = |p: f64, m: f64| ((p - m) / (2.0 * f64::from(eps))) as f32;
         for &i in inputs {
             let (mut p, mut m) = (x.to_vec(), x.to_vec());
@@ -399,7 +431,7 @@ mod tests {
                     .num_threads(n)
                     .build()
                     .unwrap()
-                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy)))
+                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, true)))
             };
             let (one, two) = (pool(1), pool(2));
             assert!(

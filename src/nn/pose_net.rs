@@ -41,8 +41,6 @@ pub struct PoseNetGrad {
     pub weights: Vec<Vec<f32>>,
     /// Per layer, the biases' gradient.
     pub biases: Vec<Vec<f32>>,
-    /// The input's gradient.
-    pub input: Vec<f32>,
 }
 
 impl PoseNetGrad {
@@ -163,16 +161,13 @@ impl PoseNet {
                 grad = relu_backward(&cache.pre_relu[i], &grad);
             }
             let (x, h, w) = &cache.inputs[i];
-            let g = layer.backward(x, *h, *w, &grad);
+            // The first layer's input is the images: no gradient is formed for it.
+            let g = layer.backward(x, *h, *w, &grad, i > 0);
             weights[i] = g.weight;
             biases[i] = g.bias;
             grad = g.input;
         }
-        PoseNetGrad {
-            weights,
-            biases,
-            input: grad,
-        }
+        PoseNetGrad { weights, biases }
     }
 }
 
@@ -215,7 +210,6 @@ mod tests {
         let d_out: [f32; OUTPUTS] = std::array::from_fn(|i| (i as f32 - 5.5) * 0.3);
         let (_, cache) = net.forward(&x, h, w);
         let g = net.backward(&cache, &d_out);
-        let dx = &g.input;
         let loss = |net: &PoseNet, x: &[f32]| -> f64 {
             net.forward(x, h, w)
                 .0
@@ -242,23 +236,5 @@ mod tests {
                 "layer {layer} weight {index}: finite difference {fd} vs analytic {a}"
             );
         }
-        // The input gradient along a fixed direction v. A single pixel's gradient is ~1e-6 here
-        // (the outputs are x 0.01), and its finite difference was off by 30 % (ReLU kinks within
-        // eps, f32 rounding); the directional derivative sums all pixels and is well resolved.
-        let v: Vec<f32> = (0..x.len())
-            .map(|i| ((i * 13 % 7) as f32 - 3.0) / 3.0)
-            .collect();
-        let along = |s: f32| -> Vec<f32> { x.iter().zip(&v).map(|(x, v)| x + s * v).collect() };
-        let fd = (loss(&net, &along(eps)) - loss(&net, &along(-eps))) / (2.0 * f64::from(eps));
-        let a: f64 = dx
-            .iter()
-            .zip(&v)
-            .map(|(g, v)| f64::from(*g) * f64::from(*v))
-            .sum();
-        assert!(a.abs() > 1e-9, "no gradient reaches the input");
-        assert!(
-            (fd - a).abs() <= 1e-8 + 0.05 * a.abs(),
-            "input along v: finite difference {fd} vs analytic {a}"
-        );
     }
 }

@@ -354,12 +354,7 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
     };
     let log = McapLog::new(LogTarget::Memory, meta.clone());
     let mut world = build_world(&pipeline, log, RunPlan::default());
-    for stage in [Stage::Ingest, Stage::SiftTriplets, Stage::ReferenceFrame] {
-        let path = run_dir.join(stage.file_name());
-        let hash = meta.stage_hashes.get(&stage).map(String::as_str);
-        restore(&mut world, stage, &path, hash)
-            .map_err(|source| RunError::Load { stage, source })?;
-    }
+    // Ingest is restored here rather than by `restore`, to keep its manifest's file names.
     let ingest_path = run_dir.join(Stage::Ingest.file_name());
     let ingest_hash = meta.stage_hashes.get(&Stage::Ingest).map(String::as_str);
     let record = read_stage_file(&ingest_path, Stage::Ingest, ingest_hash).map_err(|source| {
@@ -368,16 +363,27 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
             source,
         }
     })?;
-    let names = ingest::restore(&record, &ingest_path)
-        .map_err(|source| RunError::Stage {
-            stage: Stage::Ingest,
-            source,
-        })?
+    let ingest = ingest::restore(&record, &ingest_path).map_err(|e| RunError::Load {
+        stage: Stage::Ingest,
+        source: ReadError::Incomplete {
+            path: ingest_path.clone(),
+            stage: Stage::Ingest.name(),
+            why: e.to_string(),
+        },
+    })?;
+    let names = ingest
         .manifest
         .images
         .iter()
         .map(|e| e.file.clone())
         .collect();
+    ingest.insert_into(&mut world);
+    for stage in [Stage::SiftTriplets, Stage::ReferenceFrame] {
+        let path = run_dir.join(stage.file_name());
+        let hash = meta.stage_hashes.get(&stage).map(String::as_str);
+        restore(&mut world, stage, &path, hash)
+            .map_err(|source| RunError::Load { stage, source })?;
+    }
     let f = &pipeline.file;
     let setup = training::build_setup(&world, f.ray_batch.ndc, f.ray_batch.near, f.ray_batch.far)
         .map_err(|source| RunError::Stage {

@@ -9,7 +9,7 @@ use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, 
 use bevy_ecs::schedule::Schedule;
 use serde::{Deserialize, Serialize};
 
-use super::pose_net::PredictedPoses;
+use super::pose_net::{PoseSource, PredictedPoses};
 use super::ray_batch::Rays;
 use super::render::{Renders, fields};
 use super::training::{TrainLog, TrainSetup, Trainer};
@@ -179,9 +179,9 @@ fn loss_system(
     if cfg.freeze_poses || pose_cfg.known_poses {
         d_out = [0.0; 12];
     }
-    let pose_grads = match &poses.cache {
-        Some(cache) => state.pose_net.backward(cache, &d_out).into_tensors(),
-        None => {
+    let pose_grads = match &poses.source {
+        PoseSource::Net(cache) => state.pose_net.backward(cache, &d_out).into_tensors(),
+        PoseSource::PerFrame => {
             let [_, i, j] = poses.frames;
             let fp = state.frame_poses.as_ref();
             vec![fp.map_or_else(Vec::new, |fp| {
@@ -197,15 +197,17 @@ fn loss_system(
     }
     let state = &mut trainer.0;
     let lr = state.coarse_adam.first().map_or(0.0, |a| a.lr());
-    if let Some(fp) = &mut state.frame_poses {
-        fp.adam.step(&mut fp.params, &pose_grads[0]);
-    } else {
-        for ((p, a), gr) in pose_net_params(&mut state.pose_net)
-            .into_iter()
-            .zip(&mut state.pose_adam)
-            .zip(&pose_grads)
-        {
-            a.step(p, gr);
+    match (&poses.source, &mut state.frame_poses) {
+        (PoseSource::PerFrame, Some(fp)) => fp.adam.step(&mut fp.params, &pose_grads[0]),
+        (PoseSource::PerFrame, None) => {}
+        (PoseSource::Net(_), _) => {
+            for ((p, a), gr) in pose_net_params(&mut state.pose_net)
+                .into_iter()
+                .zip(&mut state.pose_adam)
+                .zip(&pose_grads)
+            {
+                a.step(p, gr);
+            }
         }
     }
     for ((p, a), gr) in state

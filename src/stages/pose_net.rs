@@ -128,8 +128,17 @@ pub struct PredictedPoses {
     pub rel: [Pose6; 2],
     /// world_from_camera of the three frames.
     pub world_from_camera: [Affine3A; 3],
-    /// For the pose net's backward pass (`None` for per-frame poses).
-    pub cache: Option<PoseNetCache>,
+    /// What made the two relative poses, for their backward pass.
+    pub source: PoseSource,
+}
+
+/// What made a step's relative poses.
+#[derive(Debug, Clone)]
+pub enum PoseSource {
+    /// The pose net, with its forward pass's cache.
+    Net(PoseNetCache),
+    /// Each frame's own parameters (`TrainState::frame_poses`).
+    PerFrame,
 }
 
 fn frame_transform(
@@ -183,16 +192,16 @@ fn pose_net_system(
     let state = &mut trainer.0;
     let triplet = state.rng.below(s.train_triplets.len());
     let frames = s.train_triplets[triplet].frames;
-    let (anchor, rel, cache, anchor_pose) = match &state.frame_poses {
+    let (anchor, rel, source, anchor_pose) = match &state.frame_poses {
         Some(fp) => {
             let own = fp.pose(frames[0]).affine();
             let rel = [fp.pose(frames[1]), fp.pose(frames[2])];
-            (Affine3A::IDENTITY, rel, None, own)
+            (Affine3A::IDENTITY, rel, PoseSource::PerFrame, own)
         }
         None => {
             let anchor = state.anchor_pose(frames[0], s.reference);
             let (rel, cache) = predict(&state.pose_net, &s.images, frames);
-            (anchor, rel, Some(cache), anchor)
+            (anchor, rel, PoseSource::Net(cache), anchor)
         }
     };
     let mut world_from_camera = [
@@ -235,7 +244,7 @@ fn pose_net_system(
         anchor,
         rel,
         world_from_camera,
-        cache,
+        source,
     });
     Ok(())
 }

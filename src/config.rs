@@ -300,7 +300,7 @@ fn apply_overrides(file: &PipelineFile, overrides: &[String]) -> Result<Pipeline
         let Some((key, value)) = arg.split_once('=') else {
             return Err(bad("expected section.key=value".into()));
         };
-        let Some((section, field)) = key.trim().split_once('.') else {
+        let Some((sections, field)) = key.trim().rsplit_once('.') else {
             return Err(bad("the key must be section.key, e.g. ingest.path".into()));
         };
         let value = value.trim();
@@ -315,9 +315,15 @@ fn apply_overrides(file: &PipelineFile, overrides: &[String]) -> Result<Pipeline
             let cwd = std::env::current_dir().map_err(|e| bad(e.to_string()))?;
             parsed = toml::Value::String(cwd.join(s).display().to_string());
         }
-        let Some(toml::Value::Table(sec)) = table.get_mut(section) else {
-            return Err(bad(format!("unknown section `{section}`")));
-        };
+        // Nested sections by their dotted path, e.g. render.hash.max_resolution.
+        let mut sec = &mut table;
+        for (depth, name) in sections.split('.').enumerate() {
+            let Some(toml::Value::Table(sub)) = sec.get_mut(name) else {
+                let path: Vec<&str> = sections.split('.').take(depth + 1).collect();
+                return Err(bad(format!("unknown section `{}`", path.join("."))));
+            };
+            sec = sub;
+        }
         sec.insert(field.to_owned(), parsed);
         let checked: Result<PipelineFile, _> = table.clone().try_into();
         if let Err(e) = checked {
@@ -367,6 +373,19 @@ mod tests {
             panic!("accepted width 0")
         };
         assert!(e.to_string().contains("ingest.width"), "{e}");
+        // Nested sections by their dotted path.
+        let p = load(
+            "[ingest]\npath = \".\"\n",
+            &["render.hash.max_resolution=512"],
+        )?;
+        assert_eq!(p.file.render.hash.max_resolution, 512);
+        let Err(e) = load("[ingest]\npath = \".\"\n", &["render.nope.levels=4"]) else {
+            panic!("accepted an unknown nested section")
+        };
+        assert!(
+            e.to_string().contains("unknown section `render.nope`"),
+            "{e}"
+        );
         Ok(())
     }
 

@@ -53,7 +53,8 @@ struct Cli {
     only: Option<Stage>,
 
     /// Override a config value: `--set section.key=value` (value in TOML syntax, or a
-    /// bare string), e.g. `--set ingest.path=/data/fern --set ingest.width=252`.
+    /// bare string), e.g. `--set ingest.path=/data/fern --set ingest.width=252`; nested
+    /// sections by their dotted path, e.g. `--set render.hash.max_resolution=512`.
     /// Repeatable. A relative ingest.path here is relative to the working directory.
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     set: Vec<String>,

@@ -8,6 +8,11 @@
 //! respect to the points (the pose gradient flows through it) and scatters the gradient into
 //! the tables one level per task, each level's samples in order, so it is bit-identical for
 //! any thread count.
+//!
+//! Every kernel runs level by level and is bound by the latency of its random table accesses,
+//! so each looks its corners up 8 points ahead and prefetches them (`for_each_prefetched`):
+//! measured with `sanerf-bench train-step --field hashgrid` (1 thread, loaded machine), 2.4x
+//! the render rate and 1.8x the training rate of the same loops without it.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -15,6 +20,79 @@ use serde::{Deserialize, Serialize};
 
 /// Features per table entry.
 pub const FEATURES: usize = 2;
+/// How many points ahead the forward pass prefetches a level's table entries.
+const AHEAD: usize = 8;
+
+/// Where a kernel's prefetches go: a slice's start and length, held as an address so that the
+/// kernel may write the slice meanwhile (a prefetch reads nothing into the program).
+#[derive(Clone, Copy)]
+struct Target {
+    start: *const f32,
+    len: usize,
+}
+
+impl Target {
+    fn of(slice: &[f32]) -> Self {
+        Self {
+            start: slice.as_ptr(),
+            len: slice.len(),
+        }
+    }
+
+    /// Asks the CPU to start loading the cache line of element `i`: a hint that changes no
+    /// result.
+    #[inline(always)]
+    fn prefetch(self, i: usize) {
+        if i >= self.len {
+            return;
+        }
+        let at = self.start.wrapping_add(i);
+        #[cfg(target_arch = "x86_64")]
+        #[expect(
+            unsafe_code,
+            reason = "the prefetch intrinsic is unsafe only for its target feature"
+        )]
+        // SAFETY: `_mm_prefetch` needs SSE, which every x86_64 CPU has (it is in the target's
+        // baseline). `at` lies inside the slice (i < len), and a prefetch neither reads into the
+        // program nor faults.
+        unsafe {
+            use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+            _mm_prefetch::<_MM_HINT_T0>(at.cast());
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = at;
+    }
+}
+
+/// Calls `f(i, offsets, extra)` for each point in order, where `look` gives a point's 8 table
+/// offsets and what else the kernel needs. The loads of a level's corners are random and bound
+/// by latency, so the lookups run [`AHEAD`] points early, in a ring, and each prefetches its
+/// entries of `target` (indexed by offset minus `base`) for when its point comes.
+#[inline(always)]
+fn for_each_prefetched<T: Copy + Default>(
+    points: &[Vec3],
+    look: impl Fn(Vec3) -> ([usize; 8], T),
+    target: Target,
+    base: usize,
+    mut f: impl FnMut(usize, [usize; 8], T),
+) {
+    let fetch = |p: Vec3| {
+        let l = look(p);
+        l.0.iter().for_each(|i| target.prefetch(i - base));
+        l
+    };
+    let mut ring = [([0usize; 8], T::default()); AHEAD];
+    for (slot, p) in ring.iter_mut().zip(points) {
+        *slot = fetch(*p);
+    }
+    for i in 0..points.len() {
+        let (idx, extra) = ring[i % AHEAD];
+        if let Some(p) = points.get(i + AHEAD) {
+            ring[i % AHEAD] = fetch(*p);
+        }
+        f(i, idx, extra);
+    }
+}
 const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
 
 /// Shape of a hash encoding.
@@ -219,8 +297,10 @@ impl HashGrid {
             if lw == 0.0 {
                 continue;
             }
-            for (p, row) in points.iter().zip(out.chunks_exact_mut(width)) {
-                let (idx, w) = self.lookup(level, *p);
+            let mut rows = out.chunks_exact_mut(width);
+            let look = |p: Vec3| self.lookup(level, p);
+            for_each_prefetched(points, look, Target::of(&self.table), 0, |_, idx, w| {
+                let Some(row) = rows.next() else { return };
                 let (mut a, mut b) = (0.0f32, 0.0f32);
                 for k in 0..8 {
                     let e = &self.table[idx[k]..idx[k] + 2];
@@ -229,7 +309,7 @@ impl HashGrid {
                 }
                 row[level * FEATURES] = lw * a;
                 row[level * FEATURES + 1] = lw * b;
-            }
+            });
         }
         out
     }
@@ -265,8 +345,12 @@ impl HashGrid {
                 continue;
             }
             let res = self.resolutions[level] as f32;
-            for ((p, g), d) in points.iter().zip(d_enc.chunks_exact(width)).zip(&mut out) {
-                let (idx, _, f) = self.lookup_frac(level, *p);
+            let look = |p: Vec3| {
+                let (idx, _, f) = self.lookup_frac(level, p);
+                (idx, f)
+            };
+            for_each_prefetched(points, look, Target::of(&self.table), 0, |i, idx, f| {
+                let (g, d) = (&d_enc[i * width..(i + 1) * width], &mut out[i]);
                 let (ga, gb) = (lw * g[level * FEATURES], lw * g[level * FEATURES + 1]);
                 let v = idx.map(|i| ga * self.table[i] + gb * self.table[i + 1]);
                 // d/df of the trilinear sum, per axis: differences along that axis.
@@ -283,7 +367,7 @@ impl HashGrid {
                         );
                 }
                 *d += dd * res;
-            }
+            });
         }
         for (p, d) in points.iter().zip(&mut out) {
             let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
@@ -328,16 +412,18 @@ impl HashGrid {
                 if w == 0.0 {
                     return;
                 }
+                let target = Target::of(g);
                 for (points, d_enc) in batches {
-                    for (p, d) in points.iter().zip(d_enc.chunks_exact(width)) {
-                        let (idx, cw) = self.lookup(level, *p);
+                    let look = |p: Vec3| self.lookup(level, p);
+                    for_each_prefetched(points, look, target, base, |j, idx, cw| {
+                        let d = &d_enc[j * width..(j + 1) * width];
                         let (ga, gb) = (w * d[level * FEATURES], w * d[level * FEATURES + 1]);
                         for k in 0..8 {
                             let i = idx[k] - base;
                             g[i] += cw[k] * ga;
                             g[i + 1] += cw[k] * gb;
                         }
-                    }
+                    });
                 }
             });
     }
@@ -476,10 +562,11 @@ mod tests {
 
     #[test]
     fn the_fast_encoding_matches_the_scalar_reference() {
-        for log2 in [8, 14] {
+        // 3 points: fewer than the prefetch ring holds.
+        for (log2, n) in [(8, 300), (14, 300), (14, 3)] {
             let mut g = grid(log2);
             g.set_progress(0.6);
-            let pts = points(300);
+            let pts = points(n);
             let fast = g.forward(&pts);
             let slow = g.forward_reference(&pts);
             for (i, (a, b)) in fast.iter().zip(&slow).enumerate() {

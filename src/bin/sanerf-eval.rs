@@ -255,7 +255,12 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
         let n = test.len() as f64;
         (Some(p / n), Some(q / n))
     };
-    let (mut row, per) = pose_row("pose net", &poses, &refs, &s.is_test);
+    let trained = if run.state.frame_poses.is_some() {
+        "per-frame (test views by PnP)"
+    } else {
+        "pose net"
+    };
+    let (mut row, per) = pose_row(trained, &poses, &refs, &s.is_test);
     (row.test_psnr, row.test_ssim) = render_metrics(&poses);
     let mut rows = vec![row];
     if args.refine > 0 {

@@ -9,6 +9,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::app::{Preprocess, Step, TrainStep, build_world};
+use crate::channels::proto::ImageManifest;
 use crate::channels::{
     LogTarget, McapLog, ReadError, RunMetadata, checkpoint_name, read_stage_file,
 };
@@ -354,30 +355,17 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun, RunError> {
     };
     let log = McapLog::new(LogTarget::Memory, meta.clone());
     let mut world = build_world(&pipeline, log, RunPlan::default());
-    // Ingest is restored here rather than by `restore`, to keep its manifest's file names.
     let ingest_path = run_dir.join(Stage::Ingest.file_name());
     let ingest_hash = meta.stage_hashes.get(&Stage::Ingest).map(String::as_str);
-    let record = read_stage_file(&ingest_path, Stage::Ingest, ingest_hash).map_err(|source| {
-        RunError::Load {
+    let names = restore_ingest(&mut world, &ingest_path, ingest_hash)
+        .map_err(|source| RunError::Load {
             stage: Stage::Ingest,
             source,
-        }
-    })?;
-    let ingest = ingest::restore(&record, &ingest_path).map_err(|e| RunError::Load {
-        stage: Stage::Ingest,
-        source: ReadError::Incomplete {
-            path: ingest_path.clone(),
-            stage: Stage::Ingest.name(),
-            why: e.to_string(),
-        },
-    })?;
-    let names = ingest
-        .manifest
+        })?
         .images
-        .iter()
-        .map(|e| e.file.clone())
+        .into_iter()
+        .map(|e| e.file)
         .collect();
-    ingest.insert_into(&mut world);
     for stage in [Stage::SiftTriplets, Stage::ReferenceFrame] {
         let path = run_dir.join(stage.file_name());
         let hash = meta.stage_hashes.get(&stage).map(String::as_str);
@@ -534,6 +522,30 @@ fn train(
     outcome
 }
 
+/// A stage file that was read whole but whose contents its stage could not restore.
+fn incomplete(path: &Path, stage: Stage, e: &PipelineError) -> ReadError {
+    ReadError::Incomplete {
+        path: path.to_owned(),
+        stage: stage.name(),
+        why: e.to_string(),
+    }
+}
+
+/// Loads the complete ingest file back into the world, and returns its manifest (which holds
+/// the images' file names).
+fn restore_ingest(
+    world: &mut bevy_ecs::world::World,
+    path: &Path,
+    hash: Option<&str>,
+) -> Result<ImageManifest, ReadError> {
+    let record = read_stage_file(path, Stage::Ingest, hash)?;
+    let mut out =
+        ingest::restore(&record, path).map_err(|e| incomplete(path, Stage::Ingest, &e))?;
+    let manifest = std::mem::take(&mut out.manifest);
+    out.insert_into(world);
+    Ok(manifest)
+}
+
 /// Loads one complete stage file back into the world.
 fn restore(
     world: &mut bevy_ecs::world::World,
@@ -541,16 +553,12 @@ fn restore(
     path: &Path,
     hash: Option<&str>,
 ) -> Result<(), ReadError> {
-    let bad = |e: PipelineError| ReadError::Incomplete {
-        path: path.to_owned(),
-        stage: stage.name(),
-        why: e.to_string(),
-    };
+    if stage == Stage::Ingest {
+        return restore_ingest(world, path, hash).map(drop);
+    }
+    let bad = |e: PipelineError| incomplete(path, stage, &e);
     let record = read_stage_file(path, stage, hash)?;
     match stage {
-        Stage::Ingest => ingest::restore(&record, path)
-            .map_err(bad)?
-            .insert_into(world),
         Stage::SiftTriplets => {
             let n = world
                 .get_resource::<ingest::Images>()

@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 
 /// Features per table entry.
 pub const FEATURES: usize = 2;
-/// How many points ahead the forward pass prefetches a level's table entries.
+const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
+/// How many points ahead the kernels look up and prefetch a level's table entries.
 const AHEAD: usize = 8;
 
 /// Where a kernel's prefetches go: a slice's start and length, held as an address so that the
@@ -93,7 +94,6 @@ fn for_each_prefetched<T: Copy + Default>(
         f(i, idx, extra);
     }
 }
-const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
 
 /// Shape of a hash encoding.
 #[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
@@ -297,10 +297,9 @@ impl HashGrid {
             if lw == 0.0 {
                 continue;
             }
-            let mut rows = out.chunks_exact_mut(width);
             let look = |p: Vec3| self.lookup(level, p);
-            for_each_prefetched(points, look, Target::of(&self.table), 0, |_, idx, w| {
-                let Some(row) = rows.next() else { return };
+            for_each_prefetched(points, look, Target::of(&self.table), 0, |i, idx, w| {
+                let row = &mut out[i * width..(i + 1) * width];
                 let (mut a, mut b) = (0.0f32, 0.0f32);
                 for k in 0..8 {
                     let e = &self.table[idx[k]..idx[k] + 2];

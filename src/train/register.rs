@@ -8,11 +8,11 @@ use glam::{Affine3A, Mat3, Vec3};
 use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
+use super::eval::render_pixels;
 use super::rays::Space;
 use super::state::{Setup, TrainState, current_poses};
 use crate::geom::Pinhole;
-use crate::geom::rays::ray_from_pixel;
-use crate::render::batch::{Fields, Sampling, render};
+use crate::render::batch::{Fields, Sampling};
 
 /// The fewest 2D-3D matches a pose is solved from.
 pub const MIN_MATCHES: usize = 6;
@@ -159,15 +159,7 @@ pub fn field_points(
     space: &Space,
     sampling: Sampling,
 ) -> Vec<Option<Vec3>> {
-    let rays: Vec<_> = pixels
-        .iter()
-        .map(|p| space.warp(ray_from_pixel(camera, pose, p[0], p[1])))
-        .collect();
-    let s = Sampling {
-        perturb: false,
-        ..sampling
-    };
-    render(fields, &rays, s, 0)
+    render_pixels(fields, camera, pose, pixels, space, sampling)
         .iter()
         .map(|r| r.last().point.and_then(|p| space.unwarp_point(p)))
         .collect()

@@ -144,6 +144,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         "/metrics/test_psnr",
         "/metrics/test_ssim",
         "/metrics/ate",
+        "/metrics/ate_sanerf_code",
         "/metrics/rot_err_deg",
         "/metrics/rpe_t",
         "/metrics/rpe_rot_deg",
@@ -264,7 +265,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(28)));
+                assert_eq!(field("message_count"), Some(Value::U64(29)));
             }
             "/pose_net/tf" | "/metrics/aligned_tf" => {
                 let Some(Value::List(t)) = field("transforms") else {
@@ -290,7 +291,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         }
         checked += 1;
     }
-    assert_eq!(checked, 29);
+    assert_eq!(checked, 30);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

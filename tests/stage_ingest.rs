@@ -62,7 +62,7 @@ fn ingest_system_writes_resources_and_messages() {
         "{k:?}"
     );
     assert_eq!(world.resource::<Split>().test(), vec![0, 8]);
-    let reference = &world.resource::<ReferencePoses>().0;
+    let reference = &world.resource::<ReferencePoses>().poses;
     assert!(
         reference
             .iter()
@@ -121,7 +121,7 @@ fn every_format_reads_the_same_cameras() {
         );
         let out = ingest::ingest(&config(&dir), &|| {}).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(out.images.0.len(), 6, "{name}");
-        for (i, (pose, want)) in out.reference.0.iter().zip(&truth.poses).enumerate() {
+        for (i, (pose, want)) in out.reference.poses.iter().zip(&truth.poses).enumerate() {
             let pose = pose.unwrap_or_else(|| panic!("{name}: cam {i} has no pose"));
             assert!(
                 pose.abs_diff_eq(*want, 1e-9),
@@ -174,7 +174,7 @@ fn plain_folder_needs_intrinsics_and_takes_them_from_config() {
     };
     let out = ingest::ingest(&cfg, &|| {}).unwrap();
     assert_eq!(out.manifest.format, "images");
-    assert!(out.reference.0.iter().all(Option::is_none));
+    assert!(out.reference.poses.iter().all(Option::is_none));
     assert_eq!(out.manifest.images[1].intrinsics_source, "config");
     assert!((out.intrinsics.0[1].cx - 7.5).abs() < 1e-12);
 }
@@ -259,7 +259,7 @@ fn shared_fern_llff_and_poses_json_agree() {
         &|| {},
     )
     .unwrap();
-    for (i, (p, q)) in a.reference.0.iter().zip(&b.reference.0).enumerate() {
+    for (i, (p, q)) in a.reference.poses.iter().zip(&b.reference.poses).enumerate() {
         let (p, q) = (p.unwrap(), q.unwrap());
         assert!(p.abs_diff_eq(q, 1e-6), "cam {i}: {p:?} != {q:?}");
     }

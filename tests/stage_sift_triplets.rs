@@ -170,7 +170,7 @@ fn epipolar_median(out: &IngestOutput, pairs: &PairMatches, features: &Features)
     let mut d = Vec::new();
     for p in &pairs.pairs {
         let (i, j) = (p.i as usize, p.j as usize);
-        let (Some(pi), Some(pj)) = (out.reference.0[i], out.reference.0[j]) else {
+        let (Some(pi), Some(pj)) = (out.reference.poses[i], out.reference.poses[j]) else {
             continue;
         };
         let f = fundamental_from_poses(&out.intrinsics.0[i], &pi, &out.intrinsics.0[j], &pj);

@@ -11,6 +11,7 @@ use glam::{Affine3A, DAffine3, DVec3};
 use sanerf::formats::export::parse_tum;
 use sanerf::formats::{SceneFormat, read_scene};
 use sanerf::geom::affine_f64;
+use sanerf::geom::code_ate::{ate_sanerf_code, llff_scale};
 use sanerf::geom::sim3::{path_extent, pose_errors};
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
@@ -25,7 +26,9 @@ use sanerf::train::register::poses_with_registration;
 /// Pose errors follow DESIGN.md §4: the estimated camera centres are aligned to the
 /// reference by a Umeyama Sim(3) over every matched camera; ATE is the RMSE (and mean) of
 /// the aligned centres' distances, rotation errors are angles after the alignment's
-/// rotation, RPE compares consecutive cameras' relative motions. Test views are rendered
+/// rotation, RPE compares consecutive cameras' relative motions. "ATE code" is the paper
+/// code's own procedure (a scale and an offset fitted per camera), for comparison with the
+/// paper only. Test views are rendered
 /// at their pose-net poses and compared with their images (PSNR, SSIM); with --refine,
 /// each test pose is then refined against the frozen field (BARF's protocol) and a second
 /// row reports the refined poses. Nothing is written into the run folder.
@@ -82,6 +85,8 @@ struct Row {
     test_rot_err_mean_deg: Option<f64>,
     rpe_t_rmse: Option<f64>,
     rpe_rot_mean_deg: Option<f64>,
+    /// The paper code's ATE (`geom::code_ate`), labelled as such.
+    ate_sanerf_code: Option<f64>,
     test_psnr: Option<f64>,
     test_ssim: Option<f64>,
 }
@@ -104,6 +109,8 @@ struct Report {
     matched: usize,
     cameras: usize,
     path_extent: Option<f64>,
+    /// The reference's smallest near bound, which sets the unit of `ate_sanerf_code`.
+    reference_near: Option<f64>,
     rows: Vec<Row>,
     per_camera: Vec<Camera>,
 }
@@ -114,31 +121,36 @@ fn basename(s: &str) -> String {
         .map_or_else(|| s.to_owned(), |n| n.to_string_lossy().into_owned())
 }
 
-/// The reference pose of each of the run's cameras, where one is known, and its label.
+/// The reference pose of each of the run's cameras, where one is known, the reference's
+/// near bound, and its label.
 fn reference_poses(
     run: &LoadedRun,
     path: Option<&Path>,
-) -> anyhow::Result<(Vec<Option<DAffine3>>, String)> {
+) -> anyhow::Result<(ReferencePoses, String)> {
     let Some(path) = path else {
         let refs = run
             .world
             .get_resource::<ReferencePoses>()
             .context("the run's scene has no reference poses; pass --reference")?;
-        return Ok((refs.0.clone(), "the scene's own".into()));
+        return Ok((refs.clone(), "the scene's own".into()));
     };
     let label = path.display().to_string();
-    let scene_of = |root: &Path, format: SceneFormat| -> anyhow::Result<Vec<Option<DAffine3>>> {
+    let scene_of = |root: &Path, format: SceneFormat| -> anyhow::Result<ReferencePoses> {
         let scene = read_scene(root, format, None)?;
+        let all = ReferencePoses::of_frames(&scene.frames);
         let by_name: std::collections::BTreeMap<String, DAffine3> = scene
             .frames
             .iter()
             .filter_map(|f| Some((basename(&f.path.to_string_lossy()), f.world_from_camera?)))
             .collect();
-        Ok(run
-            .names
-            .iter()
-            .map(|n| by_name.get(&basename(n)).copied())
-            .collect())
+        Ok(ReferencePoses {
+            poses: run
+                .names
+                .iter()
+                .map(|n| by_name.get(&basename(n)).copied())
+                .collect(),
+            near: all.near,
+        })
     };
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
     let parent = path.parent().unwrap_or(Path::new("."));
@@ -161,28 +173,39 @@ fn reference_poses(
                         run.names.len()
                     );
                 }
-                poses.into_iter().map(Some).collect()
+                ReferencePoses {
+                    poses: poses.into_iter().map(Some).collect(),
+                    near: None,
+                }
             }
         }
     };
     Ok((refs, label))
 }
 
-/// Pose errors of `poses` against `refs` (row fields and per-camera errors).
+/// Pose errors of `poses` against `refs` (row fields and per-camera errors); `anchor` is the
+/// run's reference camera.
 fn pose_row(
     label: &str,
     poses: &[Option<Affine3A>],
-    refs: &[Option<DAffine3>],
+    refs: &ReferencePoses,
+    anchor: usize,
     is_test: &[bool],
 ) -> (Row, Vec<(usize, f64, f64)>) {
     let estimate: Vec<Option<DAffine3>> =
         poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
     let mut row = Row {
         poses: label.to_owned(),
+        ate_sanerf_code: ate_sanerf_code(
+            &refs.poses,
+            &estimate,
+            anchor,
+            refs.near.map_or(1.0, llff_scale),
+        ),
         ..Row::default()
     };
     let mut per = Vec::new();
-    let Some(pe) = pose_errors(refs, &estimate) else {
+    let Some(pe) = pose_errors(&refs.poses, &estimate) else {
         return (row, per);
     };
     let te = &pe.trajectory;
@@ -222,7 +245,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     let poses = poses_with_registration(&run.state, field, s, sampling);
     let matched = poses
         .iter()
-        .zip(&refs)
+        .zip(&refs.poses)
         .filter(|(p, r)| p.is_some() && r.is_some())
         .count();
     if matched < 3 {
@@ -230,7 +253,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             "only {matched} of the run's cameras have both a pose and a reference pose (3 are needed)"
         );
     }
-    let centres: Vec<DVec3> = refs.iter().flatten().map(|p| p.translation).collect();
+    let centres: Vec<DVec3> = refs.poses.iter().flatten().map(|p| p.translation).collect();
     let path_extent = path_extent(&centres);
     let test: Vec<usize> = (0..s.images.len())
         .filter(|&k| s.is_test[k] && poses[k].is_some())
@@ -260,7 +283,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     } else {
         "pose net"
     };
-    let (mut row, per) = pose_row(trained, &poses, &refs, &s.is_test);
+    let (mut row, per) = pose_row(trained, &poses, &refs, s.reference, &s.is_test);
     (row.test_psnr, row.test_ssim) = render_metrics(&poses);
     let mut rows = vec![row];
     if args.refine > 0 {
@@ -291,6 +314,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             &format!("refined ({} iters)", args.refine),
             &refined,
             &refs,
+            s.reference,
             &s.is_test,
         );
         (row.test_psnr, row.test_ssim) = render_metrics(&refined);
@@ -316,6 +340,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
         matched,
         cameras: s.images.len(),
         path_extent: Some(path_extent),
+        reference_near: refs.near,
         rows,
         per_camera,
     })
@@ -336,10 +361,11 @@ fn table(r: &Report) -> String {
         f(r.path_extent, 4)
     );
     out.push_str(&format!(
-        "{:<20} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+        "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
         "poses",
         "ATE rmse",
         "ATE mean",
+        "ATE code",
         "rot mean",
         "rot med",
         "test pos",
@@ -351,10 +377,11 @@ fn table(r: &Report) -> String {
     ));
     for row in &r.rows {
         out.push_str(&format!(
-            "{:<20} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+            "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
             row.poses,
             f(row.ate_rmse, 4),
             f(row.ate_mean, 4),
+            f(row.ate_sanerf_code, 4),
             f(row.rot_err_mean_deg, 2),
             f(row.rot_err_median_deg, 2),
             f(row.test_pos_err_mean, 4),
@@ -366,5 +393,13 @@ fn table(r: &Report) -> String {
         ));
     }
     out.push_str("\nrotation errors in degrees; ATE, positions and RPE t in the reference's units; PSNR in dB over the test views\n");
+    out.push_str(&format!(
+        "ATE code: the paper code's procedure (a scale and offset fitted per camera, mean absolute residual), in {}\n",
+        if r.reference_near.is_some() {
+            "load_llff units (1 / (0.75 x the smallest near bound))"
+        } else {
+            "the reference's units (the reference gives no depth bounds)"
+        }
+    ));
     out
 }

@@ -104,7 +104,7 @@ fn export(args: &Args) -> anyhow::Result<PathBuf> {
             .filter_map(|(k, v)| {
                 Some((
                     v.world_from_camera.translation,
-                    refs.0.get(*k).copied().flatten()?.translation,
+                    refs.poses.get(*k).copied().flatten()?.translation,
                 ))
             })
             .collect();

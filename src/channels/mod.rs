@@ -171,6 +171,10 @@ pub const ALL: &[ChannelSpec] = &[
         schema: "sanerf.Scalar",
     },
     ChannelSpec {
+        topic: "/metrics/ate_sanerf_code",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
         topic: "/metrics/rot_err_deg",
         schema: "sanerf.Scalar",
     },

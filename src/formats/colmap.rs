@@ -61,6 +61,7 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
                 path: images.join(&img.name),
                 intrinsics: Some(cam.clone()),
                 world_from_camera: Some(world_from_colmap(img.qvec, img.tvec)),
+                near: None,
             })
         })
         .collect()

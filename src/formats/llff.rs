@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{FormatError, Frame, list_images, npy};
+use super::{FormatError, Frame, list_images, npy, positive};
 use crate::geom::{Pinhole, affine_from_rows, opencv_from_llff};
 
 /// Reads `root/poses_bounds.npy` and pairs its rows with the sorted images in `images`.
@@ -33,7 +33,7 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
         .enumerate()
         .map(|(i, path)| {
             let r = array.row(i);
-            // Row-major 3x5: [down, right, back, C, (H, W, f)].
+            // Row-major 3x5: [down, right, back, C, (H, W, f)], then (near, far).
             let rows = [
                 [r[0], r[1], r[2], r[3]],
                 [r[5], r[6], r[7], r[8]],
@@ -57,6 +57,7 @@ pub(super) fn read(root: &Path, images: &Path) -> Result<Vec<Frame>, FormatError
                 path,
                 intrinsics: Some(Pinhole::centred(focal, width, height)),
                 world_from_camera: Some(opencv_from_llff(&affine_from_rows(&rows))),
+                near: positive(r[15]),
             })
         })
         .collect()

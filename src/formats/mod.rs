@@ -65,6 +65,9 @@ pub struct Frame {
     pub intrinsics: Option<Pinhole>,
     /// Reference pose from the scene file, for evaluation only.
     pub world_from_camera: Option<DAffine3>,
+    /// The near depth bound from the scene file (LLFF's bounds, `poses.json`'s `near`), in the
+    /// reference pose's units: the unit of the paper code's ATE (evaluation only).
+    pub near: Option<f64>,
 }
 
 /// The views of a scene, in camera-index order.
@@ -143,6 +146,7 @@ pub fn read_scene(
                     path,
                     intrinsics: None,
                     world_from_camera: None,
+                    near: None,
                 })
                 .collect()
         }
@@ -244,6 +248,11 @@ fn rows_3x4(value: Option<&serde_json::Value>, key: &str) -> Result<[[f64; 4]; 3
     }
     rotation_check(&rows).map_err(|why| format!("`{key}`: {why}"))?;
     Ok(rows)
+}
+
+/// `v` where it is a finite positive number (a depth bound), else `None`.
+pub(super) fn positive(v: f64) -> Option<f64> {
+    (v.is_finite() && v > 0.0).then_some(v)
 }
 
 /// Whether the 3x3 part of `rows` is a rotation (orthonormal within 1e-3, determinant +1),

@@ -1,11 +1,12 @@
 //! The `poses.json` layout of sanerf's development data (`shared/data/README.md`):
-//! per frame `file`, `c2w` (3x4, OpenCV axes), `fx fy cx cy width height`, `distortion`.
+//! per frame `file`, `c2w` (3x4, OpenCV axes), `fx fy cx cy width height`, `distortion`, and
+//! optionally `near`.
 
 use std::path::Path;
 
 use serde_json::Value;
 
-use super::{FormatError, Frame, json_frames, rows_3x4};
+use super::{FormatError, Frame, json_frames, positive, rows_3x4};
 use crate::geom::{Pinhole, affine_from_rows};
 
 pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
@@ -63,6 +64,7 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
                     distortion,
                 }),
                 world_from_camera: Some(affine_from_rows(&rows)),
+                near: f.get("near").and_then(Value::as_f64).and_then(positive),
             })
         })
         .collect()

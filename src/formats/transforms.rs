@@ -29,6 +29,7 @@ pub(super) fn read(path: &Path) -> Result<Vec<Frame>, FormatError> {
                 path: image,
                 intrinsics: Some(intrinsics),
                 world_from_camera: Some(opencv_from_opengl(&affine_from_rows(&rows))),
+                near: None,
             })
         })
         .collect()

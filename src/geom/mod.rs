@@ -10,6 +10,7 @@
 //!   (+x right, +y up, +z back) by [`opencv_from_opengl`], LLFF
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
+pub mod code_ate;
 pub mod euler;
 pub mod path;
 pub mod pose;

@@ -228,9 +228,25 @@ impl Split {
     }
 }
 
-/// Reference `world_from_camera` per camera, from the scene file: evaluation only.
+/// Reference poses from the scene file: evaluation only.
 #[derive(Resource, Debug, Clone, PartialEq)]
-pub struct ReferencePoses(pub Vec<Option<DAffine3>>);
+pub struct ReferencePoses {
+    /// `world_from_camera` per camera, where the scene gives one.
+    pub poses: Vec<Option<DAffine3>>,
+    /// The smallest near depth bound over the cameras, where the scene gives bounds: it sets
+    /// the unit of the paper code's ATE ([`crate::geom::code_ate::llff_scale`]).
+    pub near: Option<f64>,
+}
+
+impl ReferencePoses {
+    /// The reference poses and bounds of a scene's frames.
+    pub fn of_frames(frames: &[crate::formats::Frame]) -> Self {
+        Self {
+            poses: frames.iter().map(|f| f.world_from_camera).collect(),
+            near: frames.iter().filter_map(|f| f.near).reduce(f64::min),
+        }
+    }
+}
 
 /// Everything the stage produces.
 #[derive(Debug, Clone, PartialEq)]
@@ -359,6 +375,7 @@ pub fn ingest(
                 .map(|p| rows_from_affine(&p).to_vec())
                 .unwrap_or_default(),
             intrinsics_source: source.to_owned(),
+            reference_near: frame.near.unwrap_or(0.0),
         });
     }
     let manifest = ImageManifest {
@@ -371,7 +388,7 @@ pub fn ingest(
         images: Images(images),
         intrinsics: Intrinsics(intrinsics),
         split,
-        reference: ReferencePoses(scene.frames.iter().map(|f| f.world_from_camera).collect()),
+        reference: ReferencePoses::of_frames(&scene.frames),
         manifest,
     })
 }
@@ -556,7 +573,15 @@ pub fn restore(record: &StageRecord, path: &Path) -> Result<IngestOutput, Pipeli
         images: Images(images),
         intrinsics: Intrinsics(intrinsics),
         split,
-        reference: ReferencePoses(reference),
+        reference: ReferencePoses {
+            poses: reference,
+            near: manifest
+                .images
+                .iter()
+                .map(|e| e.reference_near)
+                .filter(|n| *n > 0.0)
+                .reduce(f64::min),
+        },
         manifest,
     })
 }

@@ -26,6 +26,7 @@ use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
 use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
 use crate::geom::affine_f64;
+use crate::geom::code_ate::{ate_sanerf_code, llff_scale};
 use crate::geom::sim3::{path_extent, pose_errors, rotation_angle_deg};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
@@ -75,6 +76,9 @@ pub struct Metrics {
     pub rpe_rot_deg: Option<f64>,
     /// The extent of the reference camera path (max distance between two centres).
     pub path_extent: Option<f64>,
+    /// The paper code's ATE, labelled as such (`geom::code_ate`): in `load_llff`'s units where
+    /// the scene gives depth bounds, else in the reference's.
+    pub ate_sanerf_code: Option<f64>,
 }
 
 const CHECKPOINT_MEDIA: &str = "application/x-bincode";
@@ -198,10 +202,10 @@ pub fn evaluate(
     let mut aligned = None;
     if let Some(refs) = reference
         && log::log_enabled!(log::Level::Debug)
-        && let Some(Some(r0)) = refs.0.get(s.reference)
+        && let Some(Some(r0)) = refs.poses.get(s.reference)
     {
         for (k, p) in poses.iter().enumerate() {
-            if let (Some(p), Some(Some(rk))) = (p, refs.0.get(k)) {
+            if let (Some(p), Some(Some(rk))) = (p, refs.poses.get(k)) {
                 let rel = r0.inverse() * *rk;
                 let e = affine_f64(p);
                 let delta = rel.matrix3.transpose() * e.matrix3;
@@ -219,7 +223,13 @@ pub fn evaluate(
     if let Some(refs) = reference {
         let estimate: Vec<Option<DAffine3>> =
             poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
-        if let Some(pe) = pose_errors(&refs.0, &estimate) {
+        m.ate_sanerf_code = ate_sanerf_code(
+            &refs.poses,
+            &estimate,
+            s.reference,
+            refs.near.map_or(1.0, llff_scale),
+        );
+        if let Some(pe) = pose_errors(&refs.poses, &estimate) {
             let te = &pe.trajectory;
             m.ate = Some(te.ate_rmse);
             m.rot_err_deg = Some(
@@ -233,7 +243,7 @@ pub fn evaluate(
             let centres: Vec<DVec3> = pe
                 .cameras
                 .iter()
-                .filter_map(|k| refs.0[*k].map(|p| p.translation))
+                .filter_map(|k| refs.poses[*k].map(|p| p.translation))
                 .collect();
             m.path_extent = Some(path_extent(&centres));
             let n = s.images.len();
@@ -316,6 +326,7 @@ fn metrics_system(
             ("/metrics/test_psnr", m.test_psnr),
             ("/metrics/test_ssim", m.test_ssim),
             ("/metrics/ate", m.ate),
+            ("/metrics/ate_sanerf_code", m.ate_sanerf_code),
             ("/metrics/rot_err_deg", m.rot_err_deg),
             ("/metrics/rpe_t", m.rpe_t),
             ("/metrics/rpe_rot_deg", m.rpe_rot_deg),

@@ -212,8 +212,8 @@ fn pose_net_system(
     if cfg.known_poses {
         let known = |k: usize| -> Option<Affine3A> {
             let refs = reference.as_ref()?;
-            let r0 = (*refs.0.get(s.reference)?)?;
-            let rk = (*refs.0.get(k)?)?;
+            let r0 = (*refs.poses.get(s.reference)?)?;
+            let rk = (*refs.poses.get(k)?)?;
             let rel = r0.inverse() * rk;
             Some(Affine3A::from_cols_array(
                 &rel.to_cols_array().map(|v| v as f32),

@@ -252,11 +252,15 @@ impl HashGrid {
         let size = self.table_len();
         let rf = res as f32;
         let scaled = p.clamp(Vec3::ZERO, Vec3::ONE) * rf;
-        let cx = scaled.x.floor().clamp(0.0, rf - 1.0);
-        let cy = scaled.y.floor().clamp(0.0, rf - 1.0);
-        let cz = scaled.z.floor().clamp(0.0, rf - 1.0);
-        let (fx, fy, fz) = (scaled.x - cx, scaled.y - cy, scaled.z - cz);
-        let (x, y, z) = (cx as u32, cy as u32, cz as u32);
+        // `scaled` is not negative, so truncation is the floor (a conversion, where `floor`
+        // is a libm call on the baseline x86_64 target); NaN gives cell 0 either way.
+        let cell = |v: f32| (v as u32).min(res - 1);
+        let (x, y, z) = (cell(scaled.x), cell(scaled.y), cell(scaled.z));
+        let (fx, fy, fz) = (
+            scaled.x - x as f32,
+            scaled.y - y as f32,
+            scaled.z - z as f32,
+        );
         let side = res as usize + 1;
         let base = level * size;
         let mut idx = [0usize; 8];

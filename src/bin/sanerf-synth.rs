@@ -31,6 +31,9 @@ struct Args {
     /// Depth of the nearest sphere's centre (the others follow 0.4 apart; the wall is at 6).
     #[arg(long, default_value_t = 3.2)]
     sphere_depth: f64,
+    /// Camera offsets along the viewing axis, uniform in +-this (scene units).
+    #[arg(long, default_value_t = 0.0)]
+    depth_jitter: f64,
     /// Seed of the textures.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -45,6 +48,7 @@ fn main() -> std::process::ExitCode {
         baseline: a.baseline,
         max_turn_deg: a.max_turn_deg,
         sphere_depth: a.sphere_depth,
+        depth_jitter: a.depth_jitter,
         seed: a.seed,
     });
     match scene.write(&a.dir) {

@@ -24,6 +24,9 @@ pub struct SceneSpec {
     pub max_turn_deg: f64,
     /// Depth of the nearest sphere's centre (the others follow 0.4 apart; the wall is at 6).
     pub sphere_depth: f64,
+    /// Camera offsets along the viewing axis, uniform in +-this (world units; 0: all cameras on
+    /// the z = 0 plane).
+    pub depth_jitter: f64,
     /// The seed of the textures and the layout.
     pub seed: u64,
 }
@@ -37,6 +40,7 @@ impl Default for SceneSpec {
             baseline: 0.4,
             max_turn_deg: 2.0,
             sphere_depth: 3.2,
+            depth_jitter: 0.0,
             seed: 1,
         }
     }
@@ -150,7 +154,14 @@ impl Scene {
                 let rot = DMat3::from_euler(glam::EulerRot::XYZ, turn(), turn(), turn());
                 DAffine3::from_mat3_translation(rot, centre)
             })
-            .collect();
+            .collect::<Vec<_>>();
+        // Drawn after every other value, so that the rest of the scene does not change with it.
+        let mut poses = poses;
+        if spec.depth_jitter > 0.0 {
+            for p in &mut poses {
+                p.translation.z = (f64::from(rng.unit()) * 2.0 - 1.0) * spec.depth_jitter;
+            }
+        }
         Self {
             spec,
             focal: 0.9 * f64::from(spec.width),
@@ -256,5 +267,28 @@ impl Scene {
             dir.join("poses.json"),
             serde_json::to_string_pretty(&json).unwrap_or_default(),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Depth jitter moves the cameras along z within its bound and changes nothing else.
+    #[test]
+    fn depth_jitter_moves_only_the_camera_depths() {
+        let flat = Scene::new(SceneSpec::default());
+        let jittered = Scene::new(SceneSpec {
+            depth_jitter: 0.1,
+            ..SceneSpec::default()
+        });
+        assert!(flat.poses.iter().all(|p| p.translation.z == 0.0));
+        let z: Vec<f64> = jittered.poses.iter().map(|p| p.translation.z).collect();
+        assert!(z.iter().all(|z| z.abs() <= 0.1), "{z:?}");
+        assert!(z.iter().any(|z| z.abs() > 0.01), "{z:?}");
+        for (a, b) in flat.poses.iter().zip(&jittered.poses) {
+            assert_eq!(a.matrix3, b.matrix3);
+            assert_eq!(a.translation.truncate(), b.translation.truncate());
+        }
     }
 }

@@ -252,6 +252,27 @@ impl Field {
 
     /// The gradient of a batch from `d_sigma` and `d_rgb` at `points` (recomputing the forward).
     pub fn backward(&self, points: &[Vec3], d_sigma: &[f32], d_rgb: &[Vec3]) -> BatchGrad {
+        self.backward_with(points, d_sigma, d_rgb, true)
+    }
+
+    /// As [`Field::backward`], for the points' gradient alone: no parameter gradient is formed
+    /// (`dense` and `d_enc` come back empty), for pose refinement against a frozen field.
+    pub fn backward_points_only(
+        &self,
+        points: &[Vec3],
+        d_sigma: &[f32],
+        d_rgb: &[Vec3],
+    ) -> BatchGrad {
+        self.backward_with(points, d_sigma, d_rgb, false)
+    }
+
+    fn backward_with(
+        &self,
+        points: &[Vec3],
+        d_sigma: &[f32],
+        d_rgb: &[Vec3],
+        params: bool,
+    ) -> BatchGrad {
         let tape = self.run(points, true);
         let n = points.len();
         let mut d: Vec<f32> = Vec::with_capacity(4 * n);
@@ -285,10 +306,14 @@ impl Field {
                 }
                 d = relu_backward(&tape.pre[i], &d);
             }
-            let g = self.layers[i].backward(&tape.inputs[i], &d);
-            dense[2 * i] = g.weight;
-            dense[2 * i + 1] = g.bias;
-            d = g.input;
+            if params {
+                let g = self.layers[i].backward(&tape.inputs[i], &d);
+                dense[2 * i] = g.weight;
+                dense[2 * i + 1] = g.bias;
+                d = g.input;
+            } else {
+                d = self.layers[i].backward_input(&d);
+            }
         }
         d_enc.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
         let d_points = match &self.grid {
@@ -309,8 +334,8 @@ impl Field {
             }
         };
         BatchGrad {
-            dense,
-            d_enc: if self.grid.is_some() {
+            dense: if params { dense } else { Vec::new() },
+            d_enc: if params && self.grid.is_some() {
                 d_enc
             } else {
                 Vec::new()

@@ -64,9 +64,9 @@ impl Dense {
         y
     }
 
-    /// `dx = dy W^T`, `dW = x^T dy`, `db = sum over rows of dy`.
-    pub fn backward(&self, x: &[f32], dy: &[f32]) -> DenseGrad {
-        let rows = x.len() / self.inputs;
+    /// `dx = dy W^T` alone, for a backward pass that needs no parameter gradient.
+    pub fn backward_input(&self, dy: &[f32]) -> Vec<f32> {
+        let rows = dy.len() / self.outputs;
         let mut input = vec![0.0; rows * self.inputs];
         gemm(
             dy,
@@ -80,6 +80,13 @@ impl Dense {
             0.0,
             &mut input,
         );
+        input
+    }
+
+    /// `dx = dy W^T`, `dW = x^T dy`, `db = sum over rows of dy`.
+    pub fn backward(&self, x: &[f32], dy: &[f32]) -> DenseGrad {
+        let rows = x.len() / self.inputs;
+        let input = self.backward_input(dy);
         let mut weight = vec![0.0; self.inputs * self.outputs];
         gemm(
             x,

@@ -256,6 +256,7 @@ fn field_pass(
     grads: &[PassGrad],
     d_origin: &mut [Vec3],
     d_direction: &mut [Vec3],
+    params: bool,
 ) -> (Vec<Vec3>, BatchGrad) {
     let mut d_sigma = Vec::new();
     let mut d_rgb = Vec::new();
@@ -268,7 +269,11 @@ fn field_pass(
     }
     let ts: Vec<Vec<f32>> = passes.iter().map(|p| p.t.clone()).collect();
     let pts = points(rays, &ts);
-    let bg = field.backward(&pts, &d_sigma, &d_rgb);
+    let bg = if params {
+        field.backward(&pts, &d_sigma, &d_rgb)
+    } else {
+        field.backward_points_only(&pts, &d_sigma, &d_rgb)
+    };
     // x = o + t d: dL/do = sum dL/dx, dL/dd = sum t dL/dx.
     let mut i = 0;
     for (k, p) in passes.iter().enumerate() {
@@ -281,15 +286,15 @@ fn field_pass(
     (pts, bg)
 }
 
-/// The gradients of a loss whose gradients with respect to the rays' passes are `grads`.
-pub fn render_backward(
+/// Each chunk's gradients; the fields' parameter gradients only with `params`.
+fn chunk_grads(
     fields: Fields<'_>,
     rays: &[Ray],
     renders: &[RayRender],
     grads: &[RayGrad],
-) -> RenderGrad {
-    let chunks: Vec<ChunkGrad> = rays
-        .par_chunks(CHUNK_RAYS)
+    params: bool,
+) -> Vec<ChunkGrad> {
+    rays.par_chunks(CHUNK_RAYS)
         .zip(renders.par_chunks(CHUNK_RAYS))
         .zip(grads.par_chunks(CHUNK_RAYS))
         .map(|((rays, renders), grads)| {
@@ -305,6 +310,7 @@ pub fn render_backward(
                 &gc,
                 &mut d_origin,
                 &mut d_direction,
+                params,
             );
             let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
             let f = fine.map(|fine| {
@@ -316,6 +322,7 @@ pub fn render_backward(
                     &gf,
                     &mut d_origin,
                     &mut d_direction,
+                    params,
                 )
             });
             ChunkGrad {
@@ -325,7 +332,17 @@ pub fn render_backward(
                 d_direction,
             }
         })
-        .collect();
+        .collect()
+}
+
+/// The gradients of a loss whose gradients with respect to the rays' passes are `grads`.
+pub fn render_backward(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    renders: &[RayRender],
+    grads: &[RayGrad],
+) -> RenderGrad {
+    let chunks = chunk_grads(fields, rays, renders, grads, true);
     let mut out = RenderGrad::default();
     let coarse: Vec<(&[Vec3], &BatchGrad)> = chunks
         .iter()
@@ -350,6 +367,23 @@ pub fn render_backward(
         out.d_direction.extend(c.d_direction);
     }
     out
+}
+
+/// As [`render_backward`], for the rays' gradients alone (`(d_origin, d_direction)`, equal to
+/// its): the fields' parameter gradients are neither formed nor summed, as refining a pose
+/// against a frozen field needs none.
+pub fn render_ray_backward(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    renders: &[RayRender],
+    grads: &[RayGrad],
+) -> (Vec<Vec3>, Vec<Vec3>) {
+    let (mut d_origin, mut d_direction) = (Vec::new(), Vec::new());
+    for c in chunk_grads(fields, rays, renders, grads, false) {
+        d_origin.extend(c.d_origin);
+        d_direction.extend(c.d_direction);
+    }
+    (d_origin, d_direction)
 }
 
 #[cfg(test)]
@@ -535,5 +569,19 @@ mod tests {
         assert_eq!(r1, renders, "renders differ between 1 thread and the pool");
         assert_eq!(g1, g2, "gradients differ between 1 thread and the pool");
         assert!(!g2.fine.is_empty() && g2.fine[0].iter().any(|v| *v != 0.0));
+        // The rays' gradients alone are those of the full backward pass, bit for bit, for a
+        // shared field as for two.
+        for shared in [false, true] {
+            let f = Fields {
+                fine: if shared { &a } else { &b },
+                shared,
+                ..fields
+            };
+            let r = render(f, &rs, s, 1);
+            let full = render_backward(f, &rs, &r, &grads);
+            let (d_o, d_d) = render_ray_backward(f, &rs, &r, &grads);
+            assert_eq!(d_o, full.d_origin, "shared {shared}");
+            assert_eq!(d_d, full.d_direction, "shared {shared}");
+        }
     }
 }

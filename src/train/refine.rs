@@ -12,7 +12,7 @@ use crate::geom::Pinhole;
 use crate::geom::pose::{Pose6, compose, rays_backward};
 use crate::geom::rays::{Ray, camera_direction, ray_from_pixel};
 use crate::nn::adam::{Adam, AdamConfig};
-use crate::render::batch::{Fields, PassGrad, RayGrad, Sampling, render, render_backward};
+use crate::render::batch::{Fields, PassGrad, RayGrad, Sampling, render, render_ray_backward};
 use crate::rng::SplitMix64;
 
 /// Settings of the refinement.
@@ -109,13 +109,13 @@ pub fn refine_pose(
             })
             .collect();
         losses.push(loss);
-        let g = render_backward(fields, &rays, &renders, &grads);
+        let (g_origin, g_direction) = render_ray_backward(fields, &rays, &renders, &grads);
         let (mut d_o, mut d_d) = (
             Vec::with_capacity(rays.len()),
             Vec::with_capacity(rays.len()),
         );
         for (k, w) in world.iter().enumerate() {
-            let (go, gd) = space.unwarp_grad(*w, g.d_origin[k], g.d_direction[k]);
+            let (go, gd) = space.unwarp_grad(*w, g_origin[k], g_direction[k]);
             d_o.push(go);
             d_d.push(gd);
         }

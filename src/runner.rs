@@ -458,6 +458,22 @@ fn train(
                 f.pose_net.adam(),
             ));
         }
+        if f.pose_net.start == crate::stages::pose_net::PoseStart::Reference
+            && let Some(fp) = state.frame_poses.as_mut()
+        {
+            let started = world
+                .get_resource::<crate::stages::ingest::ReferencePoses>()
+                .map(|r| fp.start_at(&r.poses, setup.setup.reference));
+            let needs = "which pose_net.start = \"reference\" needs";
+            let why = match started {
+                Some(Ok(())) => None,
+                Some(Err(k)) => Some(format!("camera {k} has no reference pose, {needs}")),
+                None => Some(format!("the scene has no reference poses, {needs}")),
+            };
+            if let Some(why) = why {
+                return Err(stage_err(Stage::PoseNet)(PipelineError::Train { why }));
+            }
+        }
     }
     let start = state.step;
     let segment = std::fs::read_dir(run_dir)

@@ -205,3 +205,20 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
         100.0 * f.ate_ratio
     );
 }
+
+/// The true poses are nearly a fixed point of the loss: started at the reference poses, the
+/// same schedule moves them by less than the random start's error. What it moves them by is the
+/// model's own bias (seed 0: 0.58 degrees mean rotation, ATE 1.6 % of the path; the same
+/// start with beta = 0 drifts to 2.5 degrees and 11 %, so L_3D is what holds them).
+#[test]
+fn the_reference_poses_stay_close_to_where_they_start() {
+    let dir = temp_dir("converge_start");
+    let run = train(&dir, &["--set", "pose_net.start=\"reference\""]);
+    let e = errors(&run);
+    assert!(
+        e.ate_ratio <= 0.025 && e.rotation_deg <= 1.0,
+        "from the reference poses: ATE {:.2} % of the path (at most 2.5 %), mean rotation {:.2} deg (at most 1)",
+        100.0 * e.ate_ratio,
+        e.rotation_deg
+    );
+}

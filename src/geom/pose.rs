@@ -26,6 +26,17 @@ impl Pose6 {
         }
     }
 
+    /// The parameters of `anchor_from_camera` (the inverse of [`Pose6::affine`]; the Euler
+    /// angles within `(-pi, pi]`, the middle one within `[-pi/2, pi/2]`).
+    pub fn from_affine(anchor_from_camera: &Affine3A) -> Self {
+        let (x, y, z) =
+            glam::Quat::from_mat3a(&anchor_from_camera.matrix3).to_euler(glam::EulerRot::XYZ);
+        Self {
+            t: anchor_from_camera.translation.into(),
+            euler: Vec3::new(x, y, z),
+        }
+    }
+
     /// The six values.
     pub fn to_array(self) -> [f32; 6] {
         [
@@ -78,6 +89,21 @@ pub fn rays_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `from_affine` inverts `affine` (the Euler convention `R = Rx Ry Rz` is glam's XYZ).
+    #[test]
+    fn from_affine_inverts_affine() {
+        let p = Pose6 {
+            t: Vec3::new(0.3, -0.2, 1.5),
+            euler: Vec3::new(0.4, -0.7, 1.2),
+        };
+        let q = Pose6::from_affine(&p.affine());
+        assert!(
+            (q.t - p.t).abs().max_element() < 1e-6
+                && (q.euler - p.euler).abs().max_element() < 1e-5,
+            "{p:?} -> {q:?}"
+        );
+    }
 
     #[test]
     fn rays_backward_matches_finite_differences() {

@@ -41,6 +41,10 @@ pub struct PoseNetConfig {
     pub kind: PoseModel,
     /// `per_frame`: the start is uniform in +-`spread` for every value (t and Euler radians).
     pub spread: f32,
+    /// `per_frame`: where the poses start: `random` (within `spread`, the method's start) or
+    /// `reference` (the scene's reference poses in the reference camera's frame). A diagnostic:
+    /// how far training moves the true poses measures the bias of the model and its loss.
+    pub start: PoseStart,
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
     /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses.
     pub known_poses: bool,
@@ -57,9 +61,21 @@ impl Default for PoseNetConfig {
             output_scale: crate::nn::pose_net::OUTPUT_SCALE,
             kind: PoseModel::Cnn,
             spread: 0.01,
+            start: PoseStart::Random,
             known_poses: false,
         }
     }
+}
+
+/// Where per-frame poses start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseStart {
+    /// Uniform in +-`spread`, the reference camera at the identity.
+    #[default]
+    Random,
+    /// The scene's reference poses (which it must have).
+    Reference,
 }
 
 /// What represents the poses.
@@ -109,6 +125,12 @@ impl PoseNetConfig {
         }
         if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
             return Err(("pose_net.decay_rate".into(), "must be in (0, 1]".into()));
+        }
+        if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
+            return Err((
+                "pose_net.start".into(),
+                "\"reference\" needs pose_net.kind = \"per_frame\"".into(),
+            ));
         }
         Ok(())
     }

@@ -3,7 +3,7 @@
 //! input of a triplet, its two relative poses composed onto the anchor's (gradient cut), and
 //! every camera's current pose.
 
-use glam::Affine3A;
+use glam::{Affine3A, DAffine3};
 use serde::{Deserialize, Serialize};
 
 use super::rays::{ImageF32, Space};
@@ -94,6 +94,21 @@ impl FramePoses {
             adam: Adam::new(adam, params.len()),
             params,
         }
+    }
+
+    /// Moves every frame to its pose in `poses` (`world_from_camera`), expressed in the frame of
+    /// `reference` (the run's world frame). `Err(k)`, with nothing changed, when frame `k` has
+    /// no pose.
+    pub fn start_at(&mut self, poses: &[Option<DAffine3>], reference: usize) -> Result<(), usize> {
+        let pose = |k: usize| poses.get(k).copied().flatten().ok_or(k);
+        let r0 = pose(reference)?;
+        let mut params = Vec::with_capacity(self.params.len());
+        for k in 0..self.params.len() / 6 {
+            let rel = (r0.inverse() * pose(k)?).as_affine3a();
+            params.extend(Pose6::from_affine(&rel).to_array());
+        }
+        self.params = params;
+        Ok(())
     }
 
     /// Frame `k`'s pose.
@@ -268,6 +283,31 @@ mod tests {
         let g = fp.grad([2, 1], 2, &d);
         assert!(g[12..18].iter().all(|v| *v == 0.0));
         assert_eq!(&g[6..12], &d[6..12]);
+    }
+
+    /// Starting at given poses expresses them in the reference's frame, and a frame without
+    /// one is named, with nothing changed.
+    #[test]
+    fn frame_poses_start_at_poses_relative_to_the_reference() {
+        let pose = |x: f64, turn: f64| {
+            Some(DAffine3::from_rotation_translation(
+                glam::DQuat::from_rotation_y(turn),
+                glam::DVec3::new(x, 0.5, 2.0),
+            ))
+        };
+        let poses = [pose(1.0, 0.1), pose(0.0, 0.0), pose(-1.0, -0.2)];
+        let mut fp = FramePoses::new(3, 1, 0.01, 7, AdamConfig::default());
+        assert_eq!(fp.start_at(&poses, 1), Ok(()));
+        assert!(fp.pose(1).to_array().iter().all(|v| v.abs() < 1e-6));
+        let p = fp.pose(2);
+        assert!((p.t - Vec3::new(-1.0, 0.0, 0.0)).length() < 1e-6, "{p:?}");
+        assert!(
+            (p.euler - Vec3::new(0.0, -0.2, 0.0)).length() < 1e-6,
+            "{p:?}"
+        );
+        let before = fp.params.clone();
+        assert_eq!(fp.start_at(&[poses[0], poses[1], None], 1), Err(2));
+        assert_eq!(fp.params, before);
     }
 
     /// The pose net with Adam fits one triplet's target poses: the optimiser wiring

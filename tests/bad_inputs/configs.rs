@@ -63,6 +63,14 @@ fn bad_configs_fail_cleanly() {
             args(p("c4s", good_scene, "\n[pose_net]\nspread = -0.1"), &[]),
         ),
         c(
+            "a reference start for the CNN",
+            "pose_net.start".into(),
+            args(
+                p("c4r", good_scene, "\n[pose_net]\nstart = \"reference\""),
+                &[],
+            ),
+        ),
+        c(
             "no rays per image",
             "ray_batch.rays_per_image".into(),
             args(

@@ -15,9 +15,13 @@
 //! - each trained camera, registered afresh by PnP against the trained field (as test views are
 //!   under per-frame poses), lands within 0.5 degrees and 10 % of the path of its trained pose.
 //!
-//! The run is deterministic (seed 0: ATE 1.48 %, rotation 1.33 degrees). Other seeds of the
-//! same schedule, measured once each: seed 1 gives 3.5 % and 0.63 degrees (it fails the ATE
-//! bound), seed 2 gives 1.3 % and 1.43 degrees.
+//! The run is deterministic (seed 0: ATE 1.79 %, rotation 1.28 degrees, in 1500 steps). Other
+//! seeds of the same schedule, measured once each: seed 1 gives 3.7 % and 0.62 degrees, seed 2
+//! 3.0 % and 0.89 degrees; both fail the ATE bound.
+//!
+//! A second test starts the poses at the truth (`pose_net.start = "reference"`) and checks that
+//! the same schedule keeps them: what it moves them by is the bias of the model and its loss,
+//! which bounds what any start can reach.
 #![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
 
 mod common;
@@ -37,7 +41,7 @@ use sanerf::train::state::current_poses;
 const PIPELINE: &str = r#"
 [run]
 seed = 0
-steps = 1000
+steps = 1500
 
 [ingest]
 path = "scene"
@@ -184,7 +188,7 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
     );
 
     // Registration, which gives test views their poses, agrees with training (seed 0: up to
-    // 0.31 deg and 8.2 % of the trained path, from 15-37 matches of a 96x72 view).
+    // 0.38 deg and 8.0 % of the trained path, from 15-37 matches of a 96x72 view).
     let (rot, pos) = registration_errors(&run);
     assert!(
         rot <= 0.5 && pos <= 0.1,
@@ -207,17 +211,19 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
 }
 
 /// The true poses are nearly a fixed point of the loss: started at the reference poses, the
-/// same schedule moves them by less than the random start's error. What it moves them by is the
-/// model's own bias (seed 0: 0.58 degrees mean rotation, ATE 1.6 % of the path; the same
-/// start with beta = 0 drifts to 2.5 degrees and 11 %, so L_3D is what holds them).
+/// same schedule turns them by a fifth of the random start's rotation error. What it moves them
+/// by is the model's own bias (seed 0: 0.24 degrees mean rotation, ATE 2.0 % of the path; the
+/// same start with beta = 0 drifts to 2.45 degrees and 13 %, so L_3D is what holds them).
+/// Before the intervals took the direction's length (`render::batch`), the same start drifted
+/// to 0.58 degrees in 1000 steps.
 #[test]
 fn the_reference_poses_stay_close_to_where_they_start() {
     let dir = temp_dir("converge_start");
     let run = train(&dir, &["--set", "pose_net.start=\"reference\""]);
     let e = errors(&run);
     assert!(
-        e.ate_ratio <= 0.025 && e.rotation_deg <= 1.0,
-        "from the reference poses: ATE {:.2} % of the path (at most 2.5 %), mean rotation {:.2} deg (at most 1)",
+        e.ate_ratio <= 0.025 && e.rotation_deg <= 0.5,
+        "from the reference poses: ATE {:.2} % of the path (at most 2.5 %), mean rotation {:.2} deg (at most 0.5)",
         100.0 * e.ate_ratio,
         e.rotation_deg
     );

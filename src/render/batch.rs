@@ -5,8 +5,11 @@
 //! - Coarse: `coarse` stratified samples in `[near, far]`, jittered when `perturb`.
 //! - Fine: `fine` more samples drawn from the coarse weights ([`sample_pdf`], no gradient),
 //!   merged with the coarse ones and sorted, rendered through the fine field.
-//! - `delta_i = t_{i+1} - t_i`, the last `1e10` (a far wall); the direction's length is not
-//!   folded into `delta` (a choice: in NDC the density absorbs it).
+//! - `delta_i = (t_{i+1} - t_i) |d|`, the last `1e10 |d|` (a far wall): the direction's length
+//!   is folded in, as nerf-pytorch does, so that opacity is per unit of length along every ray.
+//!   (Without it, opacity was per unit of `t`, whose length differs from camera to camera in
+//!   NDC: started at the true poses of the generated scene, training turned them by 0.58
+//!   degrees, against 0.22 with it.)
 //!
 //! Rays go in fixed chunks of [`CHUNK_RAYS`], in parallel; gradients are summed chunk by chunk
 //! in order, and the jitter is a hash of `(seed, ray, sample)`, so results are bit-identical
@@ -117,9 +120,10 @@ pub struct RenderGrad {
     pub d_direction: Vec<Vec3>,
 }
 
-fn deltas(t: &[f32]) -> Vec<f32> {
-    let mut d: Vec<f32> = t.windows(2).map(|w| w[1] - w[0]).collect();
-    d.push(FAR_DELTA);
+/// The intervals of samples `t` along a ray whose direction is `length` long.
+fn deltas(t: &[f32], length: f32) -> Vec<f32> {
+    let mut d: Vec<f32> = t.windows(2).map(|w| (w[1] - w[0]) * length).collect();
+    d.push(FAR_DELTA * length);
     d
 }
 
@@ -139,7 +143,7 @@ fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
             let n = t.len();
             let (sigma, rgb) = (out.sigma[k..k + n].to_vec(), out.rgb[k..k + n].to_vec());
             k += n;
-            let delta = deltas(&t);
+            let delta = deltas(&t, r.direction.length());
             let o = composite(&sigma, &rgb, &t, &delta);
             Pass {
                 point: expected_point(r.origin, r.direction, &o),
@@ -235,10 +239,18 @@ pub fn render(fields: Fields<'_>, rays: &[Ray], s: Sampling, seed: u64) -> Vec<R
         .collect()
 }
 
-/// Per-sample gradients of one pass and its ray's origin/direction gradient from the point.
+/// Per-sample gradients of one pass and its ray's origin/direction gradient from the point
+/// and from the intervals' length.
 fn pass_backward(ray: &Ray, p: &Pass, g: &PassGrad) -> (Vec<f32>, Vec<Vec3>, Vec3, Vec3) {
-    let (d_o, d_d, d_w) = expected_point_backward(ray.direction, &p.out, &p.t, g.point);
+    let (d_o, mut d_d, d_w) = expected_point_backward(ray.direction, &p.out, &p.t, g.point);
     let (d_sigma, d_rgb) = composite_backward(&p.out, &p.rgb, &p.t, &p.delta, g.out, Some(&d_w));
+    // Opacity depends on sigma_i delta_i with delta_i proportional to |d|, so
+    // dL/d|d| = sum_i sigma_i dL/dsigma_i / |d|, and d|d|/dd = d / |d|.
+    let length2 = ray.direction.length_squared();
+    if length2 > 0.0 {
+        let s: f32 = p.sigma.iter().zip(&d_sigma).map(|(s, g)| s * g).sum();
+        d_d += ray.direction * (s / length2);
+    }
     (d_sigma, d_rgb, d_o, d_d)
 }
 
@@ -429,6 +441,91 @@ mod tests {
                 )
             })
             .sum()
+    }
+
+    /// Scaling a ray's direction lengthens its intervals (their length is folded into delta)
+    /// and moves its samples: the gradient along the direction matches finite differences, and
+    /// for some ray the intervals' share of it is large enough that leaving it out would fail.
+    #[test]
+    fn the_direction_length_gradient_matches_finite_differences() {
+        // A smooth field (positional encoding, no hash cells), so that the finite differences
+        // of moving samples see no kinks.
+        let cfg = crate::nn::field::FieldConfig {
+            kind: crate::nn::field::FieldKind::Mlp,
+            hidden: 16,
+            depth: 3,
+            frequencies: 2,
+            ..crate::nn::field::small_hash_config()
+        };
+        let mut v = test_values(4, 1 << 14).into_iter().cycle();
+        let a = Field::new(cfg, &mut || v.next().unwrap_or(0.0) * 0.5 + 0.5);
+        let fields = Fields {
+            coarse: &a,
+            fine: &a,
+            shared: true,
+        };
+        let s = Sampling {
+            coarse: 32,
+            fine: 0,
+            near: 0.0,
+            far: 1.0,
+            perturb: false,
+        };
+        let rs = rays(6);
+        let wc = Vec3::new(0.7, -0.4, 0.9);
+        let rgb_loss = |r: &[Ray]| -> f64 {
+            render(fields, r, s, 1)
+                .iter()
+                .map(|x| f64::from(wc.dot(x.coarse.out.rgb)))
+                .sum()
+        };
+        let renders = render(fields, &rs, s, 1);
+        let g = PassGrad {
+            out: RayOutputGrad {
+                rgb: wc,
+                ..Default::default()
+            },
+            point: Vec3::ZERO,
+        };
+        let grads = vec![
+            RayGrad {
+                coarse: g,
+                fine: PassGrad::default(),
+            };
+            rs.len()
+        ];
+        let an = render_backward(fields, &rs, &renders, &grads);
+        // Small steps: the ReLU layers' kinks bend the finite differences of larger ones.
+        let eps = 3e-4f32;
+        let mut decisive = 0.0f64;
+        for k in 0..rs.len() {
+            let scaled = |f: f32| {
+                let mut r = rs.clone();
+                r[k].direction *= f;
+                rgb_loss(&r)
+            };
+            let fd = (scaled(1.0 + eps) - scaled(1.0 - eps)) / (2.0 * f64::from(eps));
+            let analytic = f64::from(rs[k].direction.dot(an.d_direction[k]));
+            // The intervals' share: sum_i sigma_i dL/dsigma_i.
+            let p = &renders[k].coarse;
+            let (d_sigma, _) = composite_backward(&p.out, &p.rgb, &p.t, &p.delta, g.out, None);
+            let share: f64 = p
+                .sigma
+                .iter()
+                .zip(&d_sigma)
+                .map(|(a, b)| f64::from(a * b))
+                .sum();
+            let tol = 3e-2 * (fd.abs() + 1e-2);
+            assert!(
+                (fd - analytic).abs() < tol,
+                "ray {k}: analytic {analytic} vs finite difference {fd} (share {share})"
+            );
+            decisive = decisive.max(share.abs() / tol);
+        }
+        assert!(
+            decisive > 5.0,
+            "the intervals' share is at most {decisive:.1} tolerances: too small to test"
+        );
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! - `delta_i = (t_{i+1} - t_i) |d|`, the last `1e10 |d|` (a far wall): the direction's length
 //!   is folded in, as nerf-pytorch does, so that opacity is per unit of length along every ray.
 //!   (Without it, opacity was per unit of `t`, whose length differs from camera to camera in
-//!   NDC: started at the true poses of the generated scene, training turned them by 0.58
+//!   NDC: started at the true poses of the generated scene, 1000 steps turned them by 0.58
 //!   degrees, against 0.22 with it.)
 //!
 //! Rays go in fixed chunks of [`CHUNK_RAYS`], in parallel; gradients are summed chunk by chunk

@@ -450,29 +450,28 @@ fn train(
     if state.step == 0 {
         state.pose_net.scale = f.pose_net.output_scale;
         if f.pose_net.kind == crate::stages::pose_net::PoseModel::PerFrame {
-            state.frame_poses = Some(crate::train::state::FramePoses::new(
+            let mut fp = crate::train::state::FramePoses::new(
                 setup.setup.images.len(),
                 setup.setup.reference,
                 f.pose_net.spread,
                 f.run.seed,
                 f.pose_net.adam(),
-            ));
-        }
-        if f.pose_net.start == crate::stages::pose_net::PoseStart::Reference
-            && let Some(fp) = state.frame_poses.as_mut()
-        {
-            let started = world
-                .get_resource::<crate::stages::ingest::ReferencePoses>()
-                .map(|r| fp.start_at(&r.poses, setup.setup.reference));
-            let needs = "which pose_net.start = \"reference\" needs";
-            let why = match started {
-                Some(Ok(())) => None,
-                Some(Err(k)) => Some(format!("camera {k} has no reference pose, {needs}")),
-                None => Some(format!("the scene has no reference poses, {needs}")),
-            };
-            if let Some(why) = why {
-                return Err(stage_err(Stage::PoseNet)(PipelineError::Train { why }));
+            );
+            if f.pose_net.start == crate::stages::pose_net::PoseStart::Reference {
+                let started = world
+                    .get_resource::<crate::stages::ingest::ReferencePoses>()
+                    .map(|r| fp.start_at(&r.poses, setup.setup.reference));
+                let needs = "which pose_net.start = \"reference\" needs";
+                let why = match started {
+                    Some(Ok(())) => None,
+                    Some(Err(k)) => Some(format!("camera {k} has no reference pose, {needs}")),
+                    None => Some(format!("the scene has no reference poses, {needs}")),
+                };
+                if let Some(why) = why {
+                    return Err(stage_err(Stage::PoseNet)(PipelineError::Train { why }));
+                }
             }
+            state.frame_poses = Some(fp);
         }
     }
     let start = state.step;

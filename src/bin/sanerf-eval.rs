@@ -11,7 +11,7 @@ use glam::{Affine3A, DAffine3, DVec3};
 use sanerf::formats::export::parse_tum;
 use sanerf::formats::{SceneFormat, read_scene};
 use sanerf::geom::affine_f64;
-use sanerf::geom::code_ate::{ate_sanerf_code, llff_scale};
+use sanerf::geom::code_ate::ate_sanerf_code;
 use sanerf::geom::sim3::{path_extent, pose_errors};
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
@@ -137,20 +137,18 @@ fn reference_poses(
     let label = path.display().to_string();
     let scene_of = |root: &Path, format: SceneFormat| -> anyhow::Result<ReferencePoses> {
         let scene = read_scene(root, format, None)?;
-        let all = ReferencePoses::of_frames(&scene.frames);
         let by_name: std::collections::BTreeMap<String, DAffine3> = scene
             .frames
             .iter()
             .filter_map(|f| Some((basename(&f.path.to_string_lossy()), f.world_from_camera?)))
             .collect();
-        Ok(ReferencePoses {
-            poses: run
-                .names
+        Ok(ReferencePoses::new(
+            run.names
                 .iter()
                 .map(|n| by_name.get(&basename(n)).copied())
                 .collect(),
-            near: all.near,
-        })
+            scene.frames.iter().map(|f| f.near),
+        ))
     };
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
     let parent = path.parent().unwrap_or(Path::new("."));
@@ -173,10 +171,7 @@ fn reference_poses(
                         run.names.len()
                     );
                 }
-                ReferencePoses {
-                    poses: poses.into_iter().map(Some).collect(),
-                    near: None,
-                }
+                ReferencePoses::new(poses.into_iter().map(Some).collect(), [])
             }
         }
     };
@@ -196,12 +191,7 @@ fn pose_row(
         poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
     let mut row = Row {
         poses: label.to_owned(),
-        ate_sanerf_code: ate_sanerf_code(
-            &refs.poses,
-            &estimate,
-            anchor,
-            refs.near.map_or(1.0, llff_scale),
-        ),
+        ate_sanerf_code: ate_sanerf_code(&refs.poses, &estimate, anchor, refs.near),
         ..Row::default()
     };
     let mut per = Vec::new();

@@ -14,7 +14,7 @@
 use glam::{DAffine3, DVec3};
 
 /// `load_llff`'s scale for a scene whose smallest near bound is `near` (`bd_factor` 0.75).
-pub fn llff_scale(near: f64) -> f64 {
+fn llff_scale(near: f64) -> f64 {
     1.0 / (0.75 * near)
 }
 
@@ -25,9 +25,9 @@ fn centre_in_anchor_gl(anchor: &DAffine3, pose: &DAffine3) -> DVec3 {
 }
 
 /// The paper code's ATE of `estimate` against `reference` (camera by camera, `None` where a
-/// camera has no pose; OpenCV camera axes), relative to camera `anchor`, with the reference
-/// centres multiplied by `unit_scale` (see [`llff_scale`]). Cameras with both poses count,
-/// the anchor excepted. `None` when the anchor lacks a pose or no other camera counts.
+/// camera has no pose; OpenCV camera axes), relative to camera `anchor`: in `load_llff` units
+/// where the reference's smallest near bound `near` is known, else in the reference's own.
+/// Cameras with both poses count, the anchor excepted. `None` when the anchor lacks a pose or no other camera counts.
 ///
 /// Where the estimate's three coordinates are equal, the fitted scale is taken as 0 (the
 /// residual is then the reference coordinates' spread about their mean); the paper code
@@ -36,8 +36,9 @@ pub fn ate_sanerf_code(
     reference: &[Option<DAffine3>],
     estimate: &[Option<DAffine3>],
     anchor: usize,
-    unit_scale: f64,
+    near: Option<f64>,
 ) -> Option<f64> {
+    let unit_scale = near.map_or(1.0, llff_scale);
     let (Some(Some(r0)), Some(Some(e0))) = (reference.get(anchor), estimate.get(anchor)) else {
         return None;
     };
@@ -103,7 +104,8 @@ mod tests {
             None,
             pose([0.0, 0.0, 0.0], [1.0, 1.0, 1.0]),
         ];
-        let e = ate_sanerf_code(&reference, &estimate, 0, 2.0).unwrap_or(f64::NAN);
+        // A near bound of 2/3: `load_llff`'s scale 2.
+        let e = ate_sanerf_code(&reference, &estimate, 0, Some(2.0 / 3.0)).unwrap_or(f64::NAN);
         assert!(
             (e - 0.067_088_604_6).abs() < 1e-9,
             "got {e}, numpy 0.0670886046"
@@ -134,8 +136,8 @@ mod tests {
                 })
             })
             .collect();
-        let e = ate_sanerf_code(&reference, &estimate, 2, 1.0).unwrap_or(f64::NAN);
+        let e = ate_sanerf_code(&reference, &estimate, 2, None).unwrap_or(f64::NAN);
         assert!(e < 1e-12, "got {e}");
-        assert_eq!(ate_sanerf_code(&reference, &estimate, 7, 1.0), None);
+        assert_eq!(ate_sanerf_code(&reference, &estimate, 7, None), None);
     }
 }

@@ -239,12 +239,20 @@ pub struct ReferencePoses {
 }
 
 impl ReferencePoses {
+    /// `poses`, with the smallest of the near bounds that are given.
+    pub fn new(poses: Vec<Option<DAffine3>>, near: impl IntoIterator<Item = Option<f64>>) -> Self {
+        Self {
+            poses,
+            near: near.into_iter().flatten().reduce(f64::min),
+        }
+    }
+
     /// The reference poses and bounds of a scene's frames.
     pub fn of_frames(frames: &[crate::formats::Frame]) -> Self {
-        Self {
-            poses: frames.iter().map(|f| f.world_from_camera).collect(),
-            near: frames.iter().filter_map(|f| f.near).reduce(f64::min),
-        }
+        Self::new(
+            frames.iter().map(|f| f.world_from_camera).collect(),
+            frames.iter().map(|f| f.near),
+        )
     }
 }
 
@@ -573,15 +581,13 @@ pub fn restore(record: &StageRecord, path: &Path) -> Result<IngestOutput, Pipeli
         images: Images(images),
         intrinsics: Intrinsics(intrinsics),
         split,
-        reference: ReferencePoses {
-            poses: reference,
-            near: manifest
+        reference: ReferencePoses::new(
+            reference,
+            manifest
                 .images
                 .iter()
-                .map(|e| e.reference_near)
-                .filter(|n| *n > 0.0)
-                .reduce(f64::min),
-        },
+                .map(|e| (e.reference_near > 0.0).then_some(e.reference_near)),
+        ),
         manifest,
     })
 }

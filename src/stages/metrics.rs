@@ -26,7 +26,7 @@ use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
 use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
 use crate::geom::affine_f64;
-use crate::geom::code_ate::{ate_sanerf_code, llff_scale};
+use crate::geom::code_ate::ate_sanerf_code;
 use crate::geom::sim3::{path_extent, pose_errors, rotation_angle_deg};
 use crate::metrics::{ImageF, psnr, ssim};
 use crate::train::eval::render_view;
@@ -223,12 +223,7 @@ pub fn evaluate(
     if let Some(refs) = reference {
         let estimate: Vec<Option<DAffine3>> =
             poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
-        m.ate_sanerf_code = ate_sanerf_code(
-            &refs.poses,
-            &estimate,
-            s.reference,
-            refs.near.map_or(1.0, llff_scale),
-        );
+        m.ate_sanerf_code = ate_sanerf_code(&refs.poses, &estimate, s.reference, refs.near);
         if let Some(pe) = pose_errors(&refs.poses, &estimate) {
             let te = &pe.trajectory;
             m.ate = Some(te.ate_rmse);

@@ -236,10 +236,7 @@ fn pose_net_system(
             let refs = reference.as_ref()?;
             let r0 = (*refs.poses.get(s.reference)?)?;
             let rk = (*refs.poses.get(k)?)?;
-            let rel = r0.inverse() * rk;
-            Some(Affine3A::from_cols_array(
-                &rel.to_cols_array().map(|v| v as f32),
-            ))
+            Some((r0.inverse() * rk).as_affine3a())
         };
         for (k, f) in frames.iter().enumerate() {
             world_from_camera[k] = known(*f).ok_or(PipelineError::Train {

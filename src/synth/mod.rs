@@ -136,7 +136,7 @@ impl Scene {
             })
             .collect();
         let n = spec.views.max(1);
-        let poses = (0..n)
+        let mut poses: Vec<DAffine3> = (0..n)
             .map(|i| {
                 // Two rows of cameras on the z = 0 plane, each turned slightly towards the centre.
                 let cols = n.div_ceil(2);
@@ -154,9 +154,8 @@ impl Scene {
                 let rot = DMat3::from_euler(glam::EulerRot::XYZ, turn(), turn(), turn());
                 DAffine3::from_mat3_translation(rot, centre)
             })
-            .collect::<Vec<_>>();
+            .collect();
         // Drawn after every other value, so that the rest of the scene does not change with it.
-        let mut poses = poses;
         if spec.depth_jitter > 0.0 {
             for p in &mut poses {
                 p.translation.z = (f64::from(rng.unit()) * 2.0 - 1.0) * spec.depth_jitter;

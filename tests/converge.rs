@@ -15,9 +15,10 @@
 //! - each trained camera, registered afresh by PnP against the trained field (as test views are
 //!   under per-frame poses), lands within 0.5 degrees and 10 % of the path of its trained pose.
 //!
-//! The run is deterministic (seed 0: ATE 1.79 %, rotation 1.28 degrees, in 1500 steps). Other
-//! seeds of the same schedule, measured once each: seed 1 gives 3.7 % and 0.62 degrees, seed 2
-//! 3.0 % and 0.89 degrees; both fail the ATE bound.
+//! The run is deterministic (seed 0: ATE 1.86 %, rotation 1.32 degrees, in 1500 steps; 1.79 %
+//! and 1.28 before the fine pass reused the coarse samples, which sums the same gradients in
+//! another order). Other seeds of the same schedule, measured once each before that change:
+//! seed 1 gives 3.7 % and 0.62 degrees, seed 2 3.0 % and 0.89 degrees; both fail the ATE bound.
 //!
 //! A second test starts the poses at the truth (`pose_net.start = "reference"`) and checks that
 //! the same schedule keeps them: what it moves them by is the bias of the model and its loss,

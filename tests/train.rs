@@ -256,6 +256,15 @@ fn finished_files(rd: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     out
 }
 
+/// How many checkpoints of `rd` are finished (under their final names).
+fn checkpoints(rd: &Path) -> usize {
+    std::fs::read_dir(rd.join("ckpt")).map_or(0, |d| {
+        d.filter_map(Result::ok)
+            .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+            .count()
+    })
+}
+
 /// The kill soak: `kill -9` at seeded moments across every stage, training included,
 /// and again during the resumes (one to three kills per run), then a last resume. After
 /// every kill, each file that had been finished before it is still there, byte for byte;
@@ -303,7 +312,21 @@ fn kill_9_during_training_then_resume_ends_equal() {
         let rounds = 1 + (next() * 3.0) as usize;
         for _ in 0..rounds.min(kills - done) {
             let mut child = smoke_command(1, &rd, &args_for(&rd)).spawn().unwrap();
-            std::thread::sleep(full.mul_f64(next() * 1.1));
+            let u = next();
+            let have = checkpoints(&rd);
+            if done % 3 == 1 && have < 5 {
+                // Every third kill waits for the next checkpoint rather than a moment: moments
+                // drawn from the reference run's time miss training when the load changes.
+                let t = std::time::Instant::now();
+                while checkpoints(&rd) <= have
+                    && child.try_wait().unwrap().is_none()
+                    && t.elapsed() < full * 10
+                {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+            } else {
+                std::thread::sleep(full.mul_f64(u * 1.1));
+            }
             let before = finished_files(&rd);
             let _ = child.kill();
             let _ = child.wait();
@@ -317,11 +340,7 @@ fn kill_9_during_training_then_resume_ends_equal() {
                     p.display()
                 );
             }
-            match kept
-                .iter()
-                .filter(|(p, _)| p.starts_with(rd.join("ckpt")))
-                .count()
-            {
+            match checkpoints(&rd) {
                 0 => before_training += 1,
                 5 => after += 1,
                 _ => in_training += 1,

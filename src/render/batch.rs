@@ -4,7 +4,10 @@
 //!
 //! - Coarse: `coarse` stratified samples in `[near, far]`, jittered when `perturb`.
 //! - Fine: `fine` more samples drawn from the coarse weights ([`sample_pdf`], no gradient),
-//!   merged with the coarse ones and sorted, rendered through the fine field.
+//!   merged with the coarse ones and sorted, rendered through the fine field. When one field
+//!   serves both passes, only the new samples go through it: the coarse samples' values are
+//!   the same, so they are merged in, and in the backward pass each of them takes the sum of
+//!   its two passes' gradients (a third less field work at 64 + 64 samples).
 //! - `delta_i = (t_{i+1} - t_i) |d|`, the last `1e10 |d|` (a far wall): the direction's length
 //!   is folded in, as nerf-pytorch does, so that opacity is per unit of length along every ray.
 //!   (Without it, opacity was per unit of `t`, whose length differs from camera to camera in
@@ -71,6 +74,9 @@ pub struct Pass {
     pub out: RayOutput,
     /// The expected point `o + d * depth / opacity`, `None` when masked.
     pub point: Option<Vec3>,
+    /// Per sample, whether its value is the coarse pass's (a fine pass through a shared
+    /// field); empty when the pass evaluated every sample itself.
+    pub reused: Vec<bool>,
 }
 
 /// A ray's coarse and (optional) fine pass.
@@ -134,25 +140,77 @@ fn points(rays: &[Ray], ts: &[Vec<f32>]) -> Vec<Vec3> {
         .collect()
 }
 
-fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
-    let out = field.forward(&points(rays, &ts));
+/// A pass from its samples and their values.
+fn pass(r: &Ray, t: Vec<f32>, sigma: Vec<f32>, rgb: Vec<Vec3>, reused: Vec<bool>) -> Pass {
+    let delta = deltas(&t, r.direction.length());
+    let o = composite(&sigma, &rgb, &t, &delta);
+    Pass {
+        point: expected_point(r.origin, r.direction, &o),
+        t,
+        delta,
+        sigma,
+        rgb,
+        out: o,
+        reused,
+    }
+}
+
+/// Evaluates `field` at every ray's samples `ts`: per ray, densities and colours.
+fn evaluate(field: &Field, rays: &[Ray], ts: &[Vec<f32>]) -> Vec<(Vec<f32>, Vec<Vec3>)> {
+    let out = field.forward(&points(rays, ts));
     let mut k = 0;
+    ts.iter()
+        .map(|t| {
+            let n = t.len();
+            let v = (out.sigma[k..k + n].to_vec(), out.rgb[k..k + n].to_vec());
+            k += n;
+            v
+        })
+        .collect()
+}
+
+fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
+    let values = evaluate(field, rays, &ts);
     rays.iter()
         .zip(ts)
-        .map(|(r, t)| {
-            let n = t.len();
-            let (sigma, rgb) = (out.sigma[k..k + n].to_vec(), out.rgb[k..k + n].to_vec());
-            k += n;
-            let delta = deltas(&t, r.direction.length());
-            let o = composite(&sigma, &rgb, &t, &delta);
-            Pass {
-                point: expected_point(r.origin, r.direction, &o),
-                t,
-                delta,
-                sigma,
-                rgb,
-                out: o,
+        .zip(values)
+        .map(|((r, t), (sigma, rgb))| pass(r, t, sigma, rgb, Vec::new()))
+        .collect()
+}
+
+/// The fine pass through the coarse pass's own field: `new_t` (sorted, per ray) is evaluated
+/// and merged with the coarse samples, in the order that a stable sort of `[new, coarse]`
+/// gives.
+fn shade_reusing(field: &Field, rays: &[Ray], coarse: &[Pass], new_t: Vec<Vec<f32>>) -> Vec<Pass> {
+    let values = evaluate(field, rays, &new_t);
+    rays.iter()
+        .zip(coarse)
+        .zip(new_t.iter().zip(values))
+        .map(|((r, c), (nt, (ns, nc)))| {
+            let n = c.t.len() + nt.len();
+            let (mut t, mut sigma, mut rgb) = (
+                Vec::with_capacity(n),
+                Vec::with_capacity(n),
+                Vec::with_capacity(n),
+            );
+            let mut reused = Vec::with_capacity(n);
+            let (mut i, mut j) = (0, 0);
+            while i < nt.len() || j < c.t.len() {
+                let take_new = j == c.t.len() || (i < nt.len() && nt[i] <= c.t[j]);
+                if take_new {
+                    t.push(nt[i]);
+                    sigma.push(ns[i]);
+                    rgb.push(nc[i]);
+                    i += 1;
+                } else {
+                    t.push(c.t[j]);
+                    sigma.push(c.sigma[j]);
+                    rgb.push(c.rgb[j]);
+                    j += 1;
+                }
+                reused.push(!take_new);
             }
+            pass(r, t, sigma, rgb, reused)
         })
         .collect()
 }
@@ -208,12 +266,20 @@ fn render_chunk(
             let mut u = u;
             u.sort_by(f32::total_cmp);
             let mut t = sample_pdf(&edges, w, &u);
-            t.extend_from_slice(&c.t);
+            // Sorted already when sample_pdf is monotone; made sure of, as the merge needs it.
             t.sort_by(f32::total_cmp);
+            if !fields.shared {
+                t.extend_from_slice(&c.t);
+                t.sort_by(f32::total_cmp);
+            }
             t
         })
         .collect();
-    let fine = shade(fields.fine, rays, fine_t);
+    let fine = if fields.shared {
+        shade_reusing(fields.coarse, rays, &coarse, fine_t)
+    } else {
+        shade(fields.fine, rays, fine_t)
+    };
     coarse
         .into_iter()
         .zip(fine)
@@ -255,47 +321,86 @@ fn pass_backward(ray: &Ray, p: &Pass, g: &PassGrad) -> (Vec<f32>, Vec<Vec3>, Vec
 }
 
 struct ChunkGrad {
+    /// The coarse field's points and gradient (with the fine pass's, when the field is shared).
     coarse: (Vec<Vec3>, BatchGrad),
+    /// The fine field's, when it is a field of its own.
     fine: Option<(Vec<Vec3>, BatchGrad)>,
     d_origin: Vec<Vec3>,
     d_direction: Vec<Vec3>,
 }
 
-fn field_pass(
-    field: &Field,
+/// Per ray, a pass's samples' gradients (densities, colours); the rays' own gradients, from
+/// the expected point and the intervals, are added to `d_origin` and `d_direction`.
+fn sample_grads(
     rays: &[Ray],
     passes: &[&Pass],
     grads: &[PassGrad],
     d_origin: &mut [Vec3],
     d_direction: &mut [Vec3],
+) -> Vec<(Vec<f32>, Vec<Vec3>)> {
+    (0..rays.len())
+        .map(|k| {
+            let (ds, dc, d_o, d_d) = pass_backward(&rays[k], passes[k], &grads[k]);
+            d_origin[k] += d_o;
+            d_direction[k] += d_d;
+            (ds, dc)
+        })
+        .collect()
+}
+
+/// The backward pass of `field` at each ray's samples `ts`, whose gradients are `g`; the
+/// points' gradients are carried onto the rays (`x = o + t d`: `dL/do = sum dL/dx`,
+/// `dL/dd = sum t dL/dx`).
+fn field_backward(
+    field: &Field,
+    rays: &[Ray],
+    ts: &[Vec<f32>],
+    g: &[(Vec<f32>, Vec<Vec3>)],
+    d_origin: &mut [Vec3],
+    d_direction: &mut [Vec3],
     params: bool,
 ) -> (Vec<Vec3>, BatchGrad) {
-    let mut d_sigma = Vec::new();
-    let mut d_rgb = Vec::new();
-    for (k, ((r, p), g)) in rays.iter().zip(passes).zip(grads).enumerate() {
-        let (ds, dc, d_o, d_d) = pass_backward(r, p, g);
-        d_sigma.extend(ds);
-        d_rgb.extend(dc);
-        d_origin[k] += d_o;
-        d_direction[k] += d_d;
-    }
-    let ts: Vec<Vec<f32>> = passes.iter().map(|p| p.t.clone()).collect();
-    let pts = points(rays, &ts);
+    let d_sigma: Vec<f32> = g.iter().flat_map(|x| x.0.iter().copied()).collect();
+    let d_rgb: Vec<Vec3> = g.iter().flat_map(|x| x.1.iter().copied()).collect();
+    let pts = points(rays, ts);
     let bg = if params {
         field.backward(&pts, &d_sigma, &d_rgb)
     } else {
         field.backward_points_only(&pts, &d_sigma, &d_rgb)
     };
-    // x = o + t d: dL/do = sum dL/dx, dL/dd = sum t dL/dx.
     let mut i = 0;
-    for (k, p) in passes.iter().enumerate() {
-        for t in &p.t {
+    for (k, t) in ts.iter().enumerate() {
+        for t in t {
             d_origin[k] += bg.d_points[i];
             d_direction[k] += *t * bg.d_points[i];
             i += 1;
         }
     }
     (pts, bg)
+}
+
+/// A shared field's samples of one ray, each once: the coarse ones, whose gradients gain
+/// those of their reuse in the fine pass, then the fine pass's new ones.
+fn merge_reused(
+    coarse: &Pass,
+    fine: &Pass,
+    (mut ds, mut dc): (Vec<f32>, Vec<Vec3>),
+    (fs, fc): (Vec<f32>, Vec<Vec3>),
+) -> (Vec<f32>, (Vec<f32>, Vec<Vec3>)) {
+    let mut t = coarse.t.clone();
+    let mut j = 0;
+    for (i, &ti) in fine.t.iter().enumerate() {
+        if fine.reused.get(i).copied().unwrap_or(false) {
+            ds[j] += fs[i];
+            dc[j] += fc[i];
+            j += 1;
+        } else {
+            t.push(ti);
+            ds.push(fs[i]);
+            dc.push(fc[i]);
+        }
+    }
+    (t, (ds, dc))
 }
 
 /// Each chunk's gradients; the fields' parameter gradients only with `params`.
@@ -315,31 +420,45 @@ fn chunk_grads(
             let mut d_direction = vec![Vec3::ZERO; n];
             let coarse: Vec<&Pass> = renders.iter().map(|r| &r.coarse).collect();
             let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
-            let c = field_pass(
+            let mut ts: Vec<Vec<f32>> = coarse.iter().map(|p| p.t.clone()).collect();
+            let mut g = sample_grads(rays, &coarse, &gc, &mut d_origin, &mut d_direction);
+            let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
+            let mut own_fine = None;
+            if let Some(fine) = fine {
+                let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
+                let g_fine = sample_grads(rays, &fine, &gf, &mut d_origin, &mut d_direction);
+                if fields.shared {
+                    (ts, g) = coarse
+                        .iter()
+                        .zip(&fine)
+                        .zip(g.into_iter().zip(g_fine))
+                        .map(|((c, f), (gc, gf))| merge_reused(c, f, gc, gf))
+                        .unzip();
+                } else {
+                    let tf: Vec<Vec<f32>> = fine.iter().map(|p| p.t.clone()).collect();
+                    own_fine = Some(field_backward(
+                        fields.fine,
+                        rays,
+                        &tf,
+                        &g_fine,
+                        &mut d_origin,
+                        &mut d_direction,
+                        params,
+                    ));
+                }
+            }
+            let c = field_backward(
                 fields.coarse,
                 rays,
-                &coarse,
-                &gc,
+                &ts,
+                &g,
                 &mut d_origin,
                 &mut d_direction,
                 params,
             );
-            let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
-            let f = fine.map(|fine| {
-                let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
-                field_pass(
-                    fields.fine,
-                    rays,
-                    &fine,
-                    &gf,
-                    &mut d_origin,
-                    &mut d_direction,
-                    params,
-                )
-            });
             ChunkGrad {
                 coarse: c,
-                fine: f,
+                fine: own_fine,
                 d_origin,
                 d_direction,
             }
@@ -358,21 +477,15 @@ pub fn render_backward(
     let mut out = RenderGrad::default();
     let coarse: Vec<(&[Vec3], &BatchGrad)> = chunks
         .iter()
-        .flat_map(|c| {
-            let fine = c.fine.as_ref().filter(|_| fields.shared);
-            std::iter::once((c.coarse.0.as_slice(), &c.coarse.1))
-                .chain(fine.map(|f| (f.0.as_slice(), &f.1)))
-        })
+        .map(|c| (c.coarse.0.as_slice(), &c.coarse.1))
         .collect();
     out.coarse = fields.coarse.accumulate(&coarse);
-    if !fields.shared {
-        let fine: Vec<(&[Vec3], &BatchGrad)> = chunks
-            .iter()
-            .filter_map(|c| c.fine.as_ref().map(|f| (f.0.as_slice(), &f.1)))
-            .collect();
-        if !fine.is_empty() {
-            out.fine = fields.fine.accumulate(&fine);
-        }
+    let fine: Vec<(&[Vec3], &BatchGrad)> = chunks
+        .iter()
+        .filter_map(|c| c.fine.as_ref().map(|f| (f.0.as_slice(), &f.1)))
+        .collect();
+    if !fine.is_empty() {
+        out.fine = fields.fine.accumulate(&fine);
     }
     for c in chunks {
         out.d_origin.extend(c.d_origin);
@@ -415,6 +528,15 @@ mod tests {
         }
         f
     }
+
+    /// 8 jittered coarse samples and 8 fine ones in [0, 1].
+    const FINE: Sampling = Sampling {
+        coarse: 8,
+        fine: 8,
+        near: 0.0,
+        far: 1.0,
+        perturb: true,
+    };
 
     fn rays(n: usize) -> Vec<Ray> {
         let v = test_values(5, 6 * n);
@@ -617,6 +739,92 @@ mod tests {
         }
     }
 
+    /// A shared field's fine pass evaluates only its new samples and reuses the coarse ones:
+    /// renders and gradients match those of two separate copies of the field, which evaluate
+    /// every sample (the field's gradient being their sum).
+    #[test]
+    fn a_shared_field_reuses_the_coarse_samples_exactly() {
+        let (a, b) = (field(1), field(1));
+        let s = FINE;
+        let rs = rays(70);
+        let grads: Vec<RayGrad> = test_values(9, 12 * rs.len())
+            .chunks_exact(12)
+            .map(|c| RayGrad {
+                coarse: PassGrad {
+                    out: RayOutputGrad {
+                        rgb: Vec3::new(c[0], c[1], c[2]),
+                        ..Default::default()
+                    },
+                    point: 0.1 * Vec3::new(c[3], c[4], c[5]),
+                },
+                fine: PassGrad {
+                    out: RayOutputGrad {
+                        rgb: Vec3::new(c[6], c[7], c[8]),
+                        ..Default::default()
+                    },
+                    point: 0.1 * Vec3::new(c[9], c[10], c[11]),
+                },
+            })
+            .collect();
+        let shared = Fields {
+            coarse: &a,
+            fine: &a,
+            shared: true,
+        };
+        let copies = Fields {
+            coarse: &a,
+            fine: &b,
+            shared: false,
+        };
+        let (r1, r2) = (render(shared, &rs, s, 3), render(copies, &rs, s, 3));
+        let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * (1.0 + y.abs());
+        for (k, (x, y)) in r1.iter().zip(&r2).enumerate() {
+            let (fx, fy) = (x.last(), y.last());
+            assert_eq!(fx.t, fy.t, "ray {k}: fine samples");
+            assert_eq!(fx.reused.iter().filter(|r| **r).count(), s.coarse);
+            assert!(fy.reused.is_empty());
+            for (p, q) in fx.sigma.iter().zip(&fy.sigma) {
+                assert!(close(*p, *q), "ray {k}: density {p} vs {q}");
+            }
+            assert!(
+                (fx.out.rgb - fy.out.rgb).abs().max_element() < 1e-5,
+                "ray {k}"
+            );
+        }
+        let (g1, g2) = (
+            render_backward(shared, &rs, &r1, &grads),
+            render_backward(copies, &rs, &r2, &grads),
+        );
+        assert!(g1.fine.is_empty());
+        for (t, (x, (y, z))) in g1
+            .coarse
+            .iter()
+            .zip(g2.coarse.iter().zip(&g2.fine))
+            .enumerate()
+        {
+            let scale = y.iter().chain(z).fold(0.0f32, |m, v| m.max(v.abs()));
+            for (i, v) in x.iter().enumerate() {
+                let want = y[i] + z[i];
+                assert!(
+                    (v - want).abs() <= 1e-4 * scale,
+                    "tensor {t} entry {i}: shared {v} vs copies {want}"
+                );
+            }
+        }
+        for (k, (x, y)) in g1.d_direction.iter().zip(&g2.d_direction).enumerate() {
+            assert!(
+                (*x - *y).length() <= 1e-4 * (1.0 + y.length()),
+                "ray {k}: {x} vs {y}"
+            );
+        }
+        for (k, (x, y)) in g1.d_origin.iter().zip(&g2.d_origin).enumerate() {
+            assert!(
+                (*x - *y).length() <= 1e-4 * (1.0 + y.length()),
+                "ray {k}: {x} vs {y}"
+            );
+        }
+    }
+
     #[test]
     fn fine_pass_gradients_and_thread_determinism() {
         let (a, b) = (field(1), field(3));
@@ -625,13 +833,7 @@ mod tests {
             fine: &b,
             shared: false,
         };
-        let s = Sampling {
-            coarse: 8,
-            fine: 8,
-            near: 0.0,
-            far: 1.0,
-            perturb: true,
-        };
+        let s = FINE;
         let rs = rays(150);
         let renders = render(fields, &rs, s, 1);
         assert_eq!(renders[0].last().t.len(), 16);

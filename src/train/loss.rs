@@ -123,6 +123,7 @@ mod tests {
                 rgb: colours,
                 out,
                 point,
+                reused: Vec::new(),
             },
             fine: None,
         }

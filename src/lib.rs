@@ -22,3 +22,10 @@ pub mod runner;
 pub mod stages;
 pub mod synth;
 pub mod train;
+
+/// mimalloc serves every allocation of the binaries and tests that link sanerf. The system
+/// allocator returns each large buffer of a training step (a hash table's gradient is 64 MB)
+/// to the kernel and faults it back in, page by page, on the next step: a 504x378 fern run of
+/// 4000 steps took 105 million minor page faults.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -20,7 +20,7 @@ use sanerf::geom::rays::{Ray, ndc_ray, ndc_ray_backward, ray_from_pixel};
 use sanerf::nn::adam::{Adam, AdamConfig};
 use sanerf::nn::field::{Field, FieldConfig, FieldKind};
 use sanerf::nn::pose_net::PoseNet;
-use sanerf::render::batch::{Fields, Sampling, render, render_backward};
+use sanerf::render::batch::{Fields, Sampling, render, render_backward, render_for_backward};
 use sanerf::rng::SplitMix64;
 use sanerf::train::loss::{LossWeights, sanerf_loss};
 use sanerf::train::state::pose_net_params;
@@ -162,7 +162,7 @@ fn train_step(
         shared: m.fine.is_none(),
     };
     let seed = rng.next_u64();
-    let renders = render(fields, &rays, s, seed);
+    let renders = render_for_backward(fields, &rays, s, seed);
     let (terms, grads) = sanerf_loss(
         &renders,
         &target,

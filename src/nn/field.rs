@@ -181,8 +181,8 @@ impl Field {
         }
     }
 
-    fn run(&self, points: &[Vec3], keep: bool) -> Tape {
-        let enc = self.encode(points);
+    /// The layers from `enc`, the encoding of `points`.
+    fn run(&self, points: &[Vec3], enc: Vec<f32>, keep: bool) -> Tape {
         let n = points.len();
         let depth = self.layers.len() - 1;
         let mut tape = Tape {
@@ -237,7 +237,14 @@ impl Field {
 
     /// Densities and colours at `points`.
     pub fn forward(&self, points: &[Vec3]) -> FieldOutput {
-        let tape = self.run(points, false);
+        self.forward_encoded(points, false).0
+    }
+
+    /// As [`Field::forward`], and with `keep` the hash encoding of `points` (hashgrid; empty
+    /// otherwise), for [`Field::backward_encoded`] to reuse: it is most of a hash-grid
+    /// field's forward cost, where the MLP field's encoding is cheap to recompute.
+    pub fn forward_encoded(&self, points: &[Vec3], keep: bool) -> (FieldOutput, Vec<f32>) {
+        let tape = self.run(points, self.encode(points), false);
         let mut out = FieldOutput {
             sigma: Vec::with_capacity(points.len()),
             rgb: Vec::with_capacity(points.len()),
@@ -247,12 +254,17 @@ impl Field {
             out.rgb
                 .push(Vec3::new(sigmoid(r[1]), sigmoid(r[2]), sigmoid(r[3])));
         }
-        out
+        let kept = if keep && self.grid.is_some() {
+            tape.enc
+        } else {
+            Vec::new()
+        };
+        (out, kept)
     }
 
     /// The gradient of a batch from `d_sigma` and `d_rgb` at `points` (recomputing the forward).
     pub fn backward(&self, points: &[Vec3], d_sigma: &[f32], d_rgb: &[Vec3]) -> BatchGrad {
-        self.backward_with(points, d_sigma, d_rgb, true)
+        self.backward_encoded(points, &[], d_sigma, d_rgb, true)
     }
 
     /// As [`Field::backward`], for the points' gradient alone: no parameter gradient is formed
@@ -263,17 +275,25 @@ impl Field {
         d_sigma: &[f32],
         d_rgb: &[Vec3],
     ) -> BatchGrad {
-        self.backward_with(points, d_sigma, d_rgb, false)
+        self.backward_encoded(points, &[], d_sigma, d_rgb, false)
     }
 
-    fn backward_with(
+    /// The backward pass from `enc`, the points' encoding as [`Field::forward_encoded`] kept
+    /// it (empty: recomputed); the parameters' gradients only with `params`.
+    pub fn backward_encoded(
         &self,
         points: &[Vec3],
+        enc: &[f32],
         d_sigma: &[f32],
         d_rgb: &[Vec3],
         params: bool,
     ) -> BatchGrad {
-        let tape = self.run(points, true);
+        let enc = if enc.is_empty() {
+            self.encode(points)
+        } else {
+            enc.to_vec()
+        };
+        let tape = self.run(points, enc, true);
         let n = points.len();
         let mut d: Vec<f32> = Vec::with_capacity(4 * n);
         for ((r, ds), dc) in tape.raw.chunks_exact(4).zip(d_sigma).zip(d_rgb) {

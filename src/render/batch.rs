@@ -77,6 +77,9 @@ pub struct Pass {
     /// Per sample, whether its value is the coarse pass's (a fine pass through a shared
     /// field); empty when the pass evaluated every sample itself.
     pub reused: Vec<bool>,
+    /// The field's encoding of the samples that this pass evaluated, in order, when rendered
+    /// by [`render_for_backward`] (hashgrid); empty otherwise.
+    pub enc: Vec<f32>,
 }
 
 /// A ray's coarse and (optional) fine pass.
@@ -141,7 +144,8 @@ fn points(rays: &[Ray], ts: &[Vec<f32>]) -> Vec<Vec3> {
 }
 
 /// A pass from its samples and their values.
-fn pass(r: &Ray, t: Vec<f32>, sigma: Vec<f32>, rgb: Vec<Vec3>, reused: Vec<bool>) -> Pass {
+fn pass(r: &Ray, t: Vec<f32>, v: Values, reused: Vec<bool>) -> Pass {
+    let Values { sigma, rgb, enc } = v;
     let delta = deltas(&t, r.direction.length());
     let o = composite(&sigma, &rgb, &t, &delta);
     Pass {
@@ -152,41 +156,62 @@ fn pass(r: &Ray, t: Vec<f32>, sigma: Vec<f32>, rgb: Vec<Vec3>, reused: Vec<bool>
         rgb,
         out: o,
         reused,
+        enc,
     }
 }
 
-/// Evaluates `field` at every ray's samples `ts`: per ray, densities and colours.
-fn evaluate(field: &Field, rays: &[Ray], ts: &[Vec<f32>]) -> Vec<(Vec<f32>, Vec<Vec3>)> {
-    let out = field.forward(&points(rays, ts));
+/// A ray's samples' values: densities, colours and (kept or empty) encoding.
+struct Values {
+    sigma: Vec<f32>,
+    rgb: Vec<Vec3>,
+    enc: Vec<f32>,
+}
+
+/// Evaluates `field` at every ray's samples `ts`: per ray, its values, with the encoding
+/// when `keep`.
+fn evaluate(field: &Field, rays: &[Ray], ts: &[Vec<f32>], keep: bool) -> Vec<Values> {
+    let (out, enc) = field.forward_encoded(&points(rays, ts), keep);
+    let width = enc.len() / out.sigma.len().max(1);
     let mut k = 0;
     ts.iter()
         .map(|t| {
             let n = t.len();
-            let v = (out.sigma[k..k + n].to_vec(), out.rgb[k..k + n].to_vec());
+            let v = Values {
+                sigma: out.sigma[k..k + n].to_vec(),
+                rgb: out.rgb[k..k + n].to_vec(),
+                enc: enc[k * width..(k + n) * width].to_vec(),
+            };
             k += n;
             v
         })
         .collect()
 }
 
-fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>) -> Vec<Pass> {
-    let values = evaluate(field, rays, &ts);
+fn shade(field: &Field, rays: &[Ray], ts: Vec<Vec<f32>>, keep: bool) -> Vec<Pass> {
+    let values = evaluate(field, rays, &ts, keep);
     rays.iter()
         .zip(ts)
         .zip(values)
-        .map(|((r, t), (sigma, rgb))| pass(r, t, sigma, rgb, Vec::new()))
+        .map(|((r, t), v)| pass(r, t, v, Vec::new()))
         .collect()
 }
 
 /// The fine pass through the coarse pass's own field: `new_t` (sorted, per ray) is evaluated
 /// and merged with the coarse samples, in the order that a stable sort of `[new, coarse]`
 /// gives.
-fn shade_reusing(field: &Field, rays: &[Ray], coarse: &[Pass], new_t: Vec<Vec<f32>>) -> Vec<Pass> {
-    let values = evaluate(field, rays, &new_t);
+fn shade_reusing(
+    field: &Field,
+    rays: &[Ray],
+    coarse: &[Pass],
+    new_t: Vec<Vec<f32>>,
+    keep: bool,
+) -> Vec<Pass> {
+    let values = evaluate(field, rays, &new_t, keep);
     rays.iter()
         .zip(coarse)
         .zip(new_t.iter().zip(values))
-        .map(|((r, c), (nt, (ns, nc)))| {
+        .map(|((r, c), (nt, new))| {
+            let (ns, nc) = (&new.sigma, &new.rgb);
             let n = c.t.len() + nt.len();
             let (mut t, mut sigma, mut rgb) = (
                 Vec::with_capacity(n),
@@ -210,7 +235,12 @@ fn shade_reusing(field: &Field, rays: &[Ray], coarse: &[Pass], new_t: Vec<Vec<f3
                 }
                 reused.push(!take_new);
             }
-            pass(r, t, sigma, rgb, reused)
+            let v = Values {
+                sigma,
+                rgb,
+                enc: new.enc,
+            };
+            pass(r, t, v, reused)
         })
         .collect()
 }
@@ -221,6 +251,7 @@ fn render_chunk(
     first: usize,
     s: Sampling,
     seed: u64,
+    keep: bool,
 ) -> Vec<RayRender> {
     let jitter = |ray: usize, k: usize, salt: u64| {
         if s.perturb {
@@ -235,7 +266,7 @@ fn render_chunk(
             stratified(s.near, s.far, s.coarse, &u)
         })
         .collect();
-    let coarse = shade(fields.coarse, rays, coarse_t);
+    let coarse = shade(fields.coarse, rays, coarse_t, keep);
     if s.fine == 0 {
         return coarse
             .into_iter()
@@ -276,9 +307,9 @@ fn render_chunk(
         })
         .collect();
     let fine = if fields.shared {
-        shade_reusing(fields.coarse, rays, &coarse, fine_t)
+        shade_reusing(fields.coarse, rays, &coarse, fine_t, keep)
     } else {
-        shade(fields.fine, rays, fine_t)
+        shade(fields.fine, rays, fine_t, keep)
     };
     coarse
         .into_iter()
@@ -295,13 +326,38 @@ fn render_chunk(
 /// # Panics
 /// When `s.coarse < 3` with fine samples (the importance bins need them).
 pub fn render(fields: Fields<'_>, rays: &[Ray], s: Sampling, seed: u64) -> Vec<RayRender> {
+    render_keeping(fields, rays, s, seed, false)
+}
+
+/// As [`render`], keeping each pass's hash encoding (`Pass::enc`), so that
+/// [`render_backward`] and [`render_ray_backward`] need not recompute it: for batches that
+/// a backward pass follows (128 bytes a sample at 16 levels).
+///
+/// # Panics
+/// As [`render`].
+pub fn render_for_backward(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    s: Sampling,
+    seed: u64,
+) -> Vec<RayRender> {
+    render_keeping(fields, rays, s, seed, true)
+}
+
+fn render_keeping(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    s: Sampling,
+    seed: u64,
+    keep: bool,
+) -> Vec<RayRender> {
     assert!(
         s.fine == 0 || s.coarse >= 3,
         "fine sampling needs 3 coarse samples"
     );
     rays.par_chunks(CHUNK_RAYS)
         .enumerate()
-        .flat_map_iter(|(c, chunk)| render_chunk(fields, chunk, c * CHUNK_RAYS, s, seed))
+        .flat_map_iter(|(c, chunk)| render_chunk(fields, chunk, c * CHUNK_RAYS, s, seed, keep))
         .collect()
 }
 
@@ -351,10 +407,15 @@ fn sample_grads(
 /// The backward pass of `field` at each ray's samples `ts`, whose gradients are `g`; the
 /// points' gradients are carried onto the rays (`x = o + t d`: `dL/do = sum dL/dx`,
 /// `dL/dd = sum t dL/dx`).
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the pieces of one chunk's backward pass"
+)]
 fn field_backward(
     field: &Field,
     rays: &[Ray],
     ts: &[Vec<f32>],
+    enc: &[f32],
     g: &[(Vec<f32>, Vec<Vec3>)],
     d_origin: &mut [Vec3],
     d_direction: &mut [Vec3],
@@ -363,11 +424,7 @@ fn field_backward(
     let d_sigma: Vec<f32> = g.iter().flat_map(|x| x.0.iter().copied()).collect();
     let d_rgb: Vec<Vec3> = g.iter().flat_map(|x| x.1.iter().copied()).collect();
     let pts = points(rays, ts);
-    let bg = if params {
-        field.backward(&pts, &d_sigma, &d_rgb)
-    } else {
-        field.backward_points_only(&pts, &d_sigma, &d_rgb)
-    };
+    let bg = field.backward_encoded(&pts, enc, &d_sigma, &d_rgb, params);
     let mut i = 0;
     for (k, t) in ts.iter().enumerate() {
         for t in t {
@@ -403,6 +460,27 @@ fn merge_reused(
     (t, (ds, dc))
 }
 
+/// The passes' kept encodings in evaluation order; empty unless every pass kept its own.
+fn encodings(passes: &[&Pass]) -> Vec<f32> {
+    if passes.iter().any(|p| p.enc.is_empty()) {
+        return Vec::new();
+    }
+    passes.iter().flat_map(|p| p.enc.iter().copied()).collect()
+}
+
+/// A shared field's kept encodings in [`merge_reused`]'s order (per ray, the coarse samples
+/// then the fine pass's new ones); empty unless every pass kept its own.
+fn shared_encodings(coarse: &[&Pass], fine: &[&Pass]) -> Vec<f32> {
+    if coarse.iter().chain(fine).any(|p| p.enc.is_empty()) {
+        return Vec::new();
+    }
+    coarse
+        .iter()
+        .zip(fine)
+        .flat_map(|(c, f)| c.enc.iter().chain(&f.enc).copied())
+        .collect()
+}
+
 /// Each chunk's gradients; the fields' parameter gradients only with `params`.
 fn chunk_grads(
     fields: Fields<'_>,
@@ -421,6 +499,7 @@ fn chunk_grads(
             let coarse: Vec<&Pass> = renders.iter().map(|r| &r.coarse).collect();
             let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
             let mut ts: Vec<Vec<f32>> = coarse.iter().map(|p| p.t.clone()).collect();
+            let mut enc = encodings(&coarse);
             let mut g = sample_grads(rays, &coarse, &gc, &mut d_origin, &mut d_direction);
             let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
             let mut own_fine = None;
@@ -428,6 +507,7 @@ fn chunk_grads(
                 let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
                 let g_fine = sample_grads(rays, &fine, &gf, &mut d_origin, &mut d_direction);
                 if fields.shared {
+                    enc = shared_encodings(&coarse, &fine);
                     (ts, g) = coarse
                         .iter()
                         .zip(&fine)
@@ -440,6 +520,7 @@ fn chunk_grads(
                         fields.fine,
                         rays,
                         &tf,
+                        &encodings(&fine),
                         &g_fine,
                         &mut d_origin,
                         &mut d_direction,
@@ -451,6 +532,7 @@ fn chunk_grads(
                 fields.coarse,
                 rays,
                 &ts,
+                &enc,
                 &g,
                 &mut d_origin,
                 &mut d_direction,
@@ -867,6 +949,25 @@ mod tests {
         });
         assert_eq!(r1, renders, "renders differ between 1 thread and the pool");
         assert_eq!(g1, g2, "gradients differ between 1 thread and the pool");
+        // Kept encodings give the gradients that recomputed ones give, bit for bit, for
+        // separate fields and for a shared one.
+        for f in [
+            fields,
+            Fields {
+                fine: &a,
+                shared: true,
+                ..fields
+            },
+        ] {
+            let kept = render_for_backward(f, &rs, s, 1);
+            assert!(kept.iter().all(|r| !r.coarse.enc.is_empty()));
+            assert_eq!(
+                render_backward(f, &rs, &kept, &grads),
+                render_backward(f, &rs, &render(f, &rs, s, 1), &grads),
+                "shared {}",
+                f.shared
+            );
+        }
         assert!(!g2.fine.is_empty() && g2.fine[0].iter().any(|v| *v != 0.0));
         // The rays' gradients alone are those of the full backward pass, bit for bit, for a
         // shared field as for two.

@@ -11,7 +11,7 @@ use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::{Seed, Step};
 use crate::nn::field::{FieldConfig, FieldKind};
 use crate::nn::hash_grid::HashGridConfig;
-use crate::render::batch::{Fields, RayRender, Sampling, render};
+use crate::render::batch::{Fields, RayRender, Sampling, render_for_backward};
 use crate::train::state::TrainState;
 
 /// Config of `[render]`.
@@ -150,7 +150,7 @@ fn render_system(
     }
     let s = cfg.sampling(setup.t_range, true);
     let salt = seed.0.wrapping_mul(0x9e37_79b9).wrapping_add(step.0);
-    let out = render(fields(&trainer.0), &rays.0.rays, s, salt);
+    let out = render_for_backward(fields(&trainer.0), &rays.0.rays, s, salt);
     commands.insert_resource(Renders(out));
     Ok(())
 }

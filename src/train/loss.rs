@@ -124,6 +124,7 @@ mod tests {
                 out,
                 point,
                 reused: Vec::new(),
+                enc: Vec::new(),
             },
             fine: None,
         }

@@ -12,7 +12,9 @@ use crate::geom::Pinhole;
 use crate::geom::pose::{Pose6, compose, rays_backward};
 use crate::geom::rays::{Ray, camera_direction, ray_from_pixel};
 use crate::nn::adam::{Adam, AdamConfig};
-use crate::render::batch::{Fields, PassGrad, RayGrad, Sampling, render, render_ray_backward};
+use crate::render::batch::{
+    Fields, PassGrad, RayGrad, Sampling, render_for_backward, render_ray_backward,
+};
 use crate::rng::SplitMix64;
 
 /// Settings of the refinement.
@@ -85,7 +87,7 @@ pub fn refine_pose(
             target.push(image.at(x, y));
         }
         let rays: Vec<Ray> = world.iter().map(|r| space.warp(*r)).collect();
-        let renders = render(fields, &rays, sampling, cfg.seed ^ (it as u64 + 1));
+        let renders = render_for_backward(fields, &rays, sampling, cfg.seed ^ (it as u64 + 1));
         // L = mean over rays of |c - target|^2, for the coarse and the fine pass.
         let n = rays.len().max(1) as f32;
         let mut loss = 0.0;

@@ -45,7 +45,9 @@ mod tests {
     use crate::geom::Pinhole;
     use crate::geom::pose::compose;
     use crate::nn::field::Field;
-    use crate::render::batch::{Fields, RayGrad, RayRender, Sampling, render, render_backward};
+    use crate::render::batch::{
+        Fields, RayGrad, RayRender, Sampling, render_backward, render_for_backward,
+    };
     use crate::rng::SplitMix64;
     use crate::synth::{Scene, SceneSpec};
     use crate::train::loss::{LossWeights, sanerf_loss};
@@ -110,7 +112,7 @@ mod tests {
                 pose: poses[k],
             });
             let batch = draw_batch(views, &corr, 12, 2, &self.space, &mut SplitMix64::new(3));
-            let renders = render(self.fields(), &batch.rays, SAMPLING, 7);
+            let renders = render_for_backward(self.fields(), &batch.rays, SAMPLING, 7);
             let w = LossWeights {
                 alpha: 1.0,
                 beta: 1.0,

@@ -302,6 +302,8 @@ fn bench_train_step(
         "threads": threads,
         "n_coarse": n_coarse,
         "n_fine_evaluated": n_coarse + n_fine,
+        // A shared field (hashgrid) reuses the coarse samples' values in the fine pass.
+        "field_evaluations_per_ray": if m.fine.is_none() { n_coarse + n_fine } else { 2 * n_coarse + n_fine },
         "steps": steps,
         "step_s_median": round(med, 4),
         "step_s_min": round(times.iter().copied().fold(f64::INFINITY, f64::min), 4),

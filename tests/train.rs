@@ -240,33 +240,39 @@ fn finished_files(rd: &Path) -> Vec<(PathBuf, Vec<u8>)> {
             out.push((p.clone(), std::fs::read(&p).unwrap()));
         }
     }
-    if let Ok(d) = std::fs::read_dir(rd.join("ckpt")) {
-        for p in d.filter_map(Result::ok).map(|e| e.path()) {
-            if p.extension().is_some_and(|x| x == "mcap") {
-                assert!(
-                    load_checkpoint(&p).is_ok(),
-                    "{} is under its final name but does not load",
-                    p.display()
-                );
-                out.push((p.clone(), std::fs::read(&p).unwrap()));
-            }
-        }
+    for p in checkpoint_paths(rd) {
+        assert!(
+            load_checkpoint(&p).is_ok(),
+            "{} is under its final name but does not load",
+            p.display()
+        );
+        out.push((p.clone(), std::fs::read(&p).unwrap()));
     }
     out.sort();
     out
 }
 
-/// How many checkpoints of `rd` are finished (under their final names).
-fn checkpoints(rd: &Path) -> usize {
-    std::fs::read_dir(rd.join("ckpt")).map_or(0, |d| {
-        d.filter_map(Result::ok)
-            .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
-            .count()
-    })
+/// The checkpoints of `rd` under their final names (`ckpt/*.mcap`).
+fn checkpoint_paths(rd: &Path) -> Vec<PathBuf> {
+    std::fs::read_dir(rd.join("ckpt")).map_or_else(
+        |_| Vec::new(),
+        |d| {
+            d.filter_map(Result::ok)
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                .collect()
+        },
+    )
 }
 
-/// The kill soak: `kill -9` at seeded moments across every stage, training included,
-/// and again during the resumes (one to three kills per run), then a last resume. After
+/// How many checkpoints of `rd` are finished.
+fn checkpoints(rd: &Path) -> usize {
+    checkpoint_paths(rd).len()
+}
+
+/// The kill soak: `kill -9` at seeded moments across every stage, training included (every
+/// third kill right after the run's next checkpoint), and again during the resumes (one to
+/// three kills per run), then a last resume. After
 /// every kill, each file that had been finished before it is still there, byte for byte;
 /// every run ends with exactly the parameters of an uninterrupted one (1 thread). CI
 /// makes 15 kills; `SANERF_SOAK_KILLS=100` (tools/kill_soak.sh) makes the long soak.

@@ -156,11 +156,7 @@ fn train_step(
     let keypoints: Vec<[usize; 3]> = (0..batch / 3)
         .map(|k| [3 * k, 3 * k + 1, 3 * k + 2])
         .collect();
-    let fields = Fields {
-        coarse: &m.coarse,
-        fine: m.fine.as_ref().unwrap_or(&m.coarse),
-        shared: m.fine.is_none(),
-    };
+    let fields = Fields::new(&m.coarse, m.fine.as_ref());
     let seed = rng.next_u64();
     let renders = render_for_backward(fields, &rays, s, seed);
     let (terms, grads) = sanerf_loss(
@@ -316,11 +312,7 @@ fn bench_train_step(
     if with_render {
         let mut rtimes = Vec::new();
         let mut rcpus = Vec::new();
-        let fields = Fields {
-            coarse: &m.coarse,
-            fine: m.fine.as_ref().unwrap_or(&m.coarse),
-            shared: m.fine.is_none(),
-        };
+        let fields = Fields::new(&m.coarse, m.fine.as_ref());
         let mut r = SplitMix64::new(4);
         let rays: Vec<Ray> = (0..batch)
             .map(|_| {

@@ -27,7 +27,8 @@ fn centre_in_anchor_gl(anchor: &DAffine3, pose: &DAffine3) -> DVec3 {
 /// The paper code's ATE of `estimate` against `reference` (camera by camera, `None` where a
 /// camera has no pose; OpenCV camera axes), relative to camera `anchor`: in `load_llff` units
 /// where the reference's smallest near bound `near` is known, else in the reference's own.
-/// Cameras with both poses count, the anchor excepted. `None` when the anchor lacks a pose or no other camera counts.
+/// Cameras with both poses count, the anchor excepted. `None` when the anchor lacks a pose or
+/// no other camera counts.
 ///
 /// Where the estimate's three coordinates are equal, the fitted scale is taken as 0 (the
 /// residual is then the reference coordinates' spread about their mean); the paper code

@@ -267,19 +267,9 @@ impl Field {
         self.backward_encoded(points, &[], d_sigma, d_rgb, true)
     }
 
-    /// As [`Field::backward`], for the points' gradient alone: no parameter gradient is formed
-    /// (`dense` and `d_enc` come back empty), for pose refinement against a frozen field.
-    pub fn backward_points_only(
-        &self,
-        points: &[Vec3],
-        d_sigma: &[f32],
-        d_rgb: &[Vec3],
-    ) -> BatchGrad {
-        self.backward_encoded(points, &[], d_sigma, d_rgb, false)
-    }
-
     /// The backward pass from `enc`, the points' encoding as [`Field::forward_encoded`] kept
-    /// it (empty: recomputed); the parameters' gradients only with `params`.
+    /// it (empty: recomputed); the parameters' gradients only with `params` (without, `dense`
+    /// and `d_enc` come back empty: pose refinement against a frozen field needs none).
     pub fn backward_encoded(
         &self,
         points: &[Vec3],

@@ -59,6 +59,18 @@ pub struct Fields<'a> {
     pub shared: bool,
 }
 
+impl<'a> Fields<'a> {
+    /// `coarse` for the coarse pass, and `fine` for the fine pass when given; without it,
+    /// `coarse` serves both (shared).
+    pub fn new(coarse: &'a Field, fine: Option<&'a Field>) -> Self {
+        Self {
+            coarse,
+            fine: fine.unwrap_or(coarse),
+            shared: fine.is_none(),
+        }
+    }
+}
+
 /// One pass of one ray: its samples, the field's values and the composite.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pass {
@@ -297,12 +309,12 @@ fn render_chunk(
             let mut u = u;
             u.sort_by(f32::total_cmp);
             let mut t = sample_pdf(&edges, w, &u);
-            // Sorted already when sample_pdf is monotone; made sure of, as the merge needs it.
-            t.sort_by(f32::total_cmp);
+            // A shared field merges the new samples into the coarse ones, which needs them
+            // sorted (sample_pdf keeps them so; this makes sure); a field of its own takes both.
             if !fields.shared {
                 t.extend_from_slice(&c.t);
-                t.sort_by(f32::total_cmp);
             }
+            t.sort_by(f32::total_cmp);
             t
         })
         .collect();
@@ -468,19 +480,6 @@ fn encodings(passes: &[&Pass]) -> Vec<f32> {
     passes.iter().flat_map(|p| p.enc.iter().copied()).collect()
 }
 
-/// A shared field's kept encodings in [`merge_reused`]'s order (per ray, the coarse samples
-/// then the fine pass's new ones); empty unless every pass kept its own.
-fn shared_encodings(coarse: &[&Pass], fine: &[&Pass]) -> Vec<f32> {
-    if coarse.iter().chain(fine).any(|p| p.enc.is_empty()) {
-        return Vec::new();
-    }
-    coarse
-        .iter()
-        .zip(fine)
-        .flat_map(|(c, f)| c.enc.iter().chain(&f.enc).copied())
-        .collect()
-}
-
 /// Each chunk's gradients; the fields' parameter gradients only with `params`.
 fn chunk_grads(
     fields: Fields<'_>,
@@ -507,7 +506,13 @@ fn chunk_grads(
                 let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
                 let g_fine = sample_grads(rays, &fine, &gf, &mut d_origin, &mut d_direction);
                 if fields.shared {
-                    enc = shared_encodings(&coarse, &fine);
+                    // merge_reused's order: per ray, the coarse samples, then the new ones.
+                    let both: Vec<&Pass> = coarse
+                        .iter()
+                        .zip(&fine)
+                        .flat_map(|(c, f)| [*c, *f])
+                        .collect();
+                    enc = encodings(&both);
                     (ts, g) = coarse
                         .iter()
                         .zip(&fine)
@@ -663,11 +668,7 @@ mod tests {
         };
         let mut v = test_values(4, 1 << 14).into_iter().cycle();
         let a = Field::new(cfg, &mut || v.next().unwrap_or(0.0) * 0.5 + 0.5);
-        let fields = Fields {
-            coarse: &a,
-            fine: &a,
-            shared: true,
-        };
+        let fields = Fields::new(&a, None);
         let s = Sampling {
             coarse: 32,
             fine: 0,
@@ -735,11 +736,7 @@ mod tests {
     #[test]
     fn ray_gradients_match_finite_differences() {
         let (a, b) = (field(1), field(3));
-        let fields = Fields {
-            coarse: &a,
-            fine: &b,
-            shared: false,
-        };
+        let fields = Fields::new(&a, Some(&b));
         let s = Sampling {
             coarse: 16,
             fine: 0,
@@ -848,16 +845,8 @@ mod tests {
                 },
             })
             .collect();
-        let shared = Fields {
-            coarse: &a,
-            fine: &a,
-            shared: true,
-        };
-        let copies = Fields {
-            coarse: &a,
-            fine: &b,
-            shared: false,
-        };
+        let shared = Fields::new(&a, None);
+        let copies = Fields::new(&a, Some(&b));
         let (r1, r2) = (render(shared, &rs, s, 3), render(copies, &rs, s, 3));
         let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * (1.0 + y.abs());
         for (k, (x, y)) in r1.iter().zip(&r2).enumerate() {
@@ -910,11 +899,7 @@ mod tests {
     #[test]
     fn fine_pass_gradients_and_thread_determinism() {
         let (a, b) = (field(1), field(3));
-        let fields = Fields {
-            coarse: &a,
-            fine: &b,
-            shared: false,
-        };
+        let fields = Fields::new(&a, Some(&b));
         let s = FINE;
         let rs = rays(150);
         let renders = render(fields, &rs, s, 1);
@@ -951,14 +936,7 @@ mod tests {
         assert_eq!(g1, g2, "gradients differ between 1 thread and the pool");
         // Kept encodings give the gradients that recomputed ones give, bit for bit, for
         // separate fields and for a shared one.
-        for f in [
-            fields,
-            Fields {
-                fine: &a,
-                shared: true,
-                ..fields
-            },
-        ] {
+        for f in [fields, Fields::new(&a, None)] {
             let kept = render_for_backward(f, &rs, s, 1);
             assert!(kept.iter().all(|r| !r.coarse.enc.is_empty()));
             assert_eq!(
@@ -972,11 +950,7 @@ mod tests {
         // The rays' gradients alone are those of the full backward pass, bit for bit, for a
         // shared field as for two.
         for shared in [false, true] {
-            let f = Fields {
-                fine: if shared { &a } else { &b },
-                shared,
-                ..fields
-            };
+            let f = Fields::new(&a, (!shared).then_some(&b));
             let r = render(f, &rs, s, 1);
             let full = render_backward(f, &rs, &r, &grads);
             let (d_o, d_d) = render_ray_backward(f, &rs, &r, &grads);

@@ -117,11 +117,7 @@ impl RenderConfig {
 
 /// The fields of a state.
 pub fn fields(state: &TrainState) -> Fields<'_> {
-    Fields {
-        coarse: &state.coarse,
-        fine: state.fine.as_ref().unwrap_or(&state.coarse),
-        shared: state.fine.is_none(),
-    }
+    Fields::new(&state.coarse, state.fine.as_ref())
 }
 
 /// The step's renders, one per ray of [`Rays`].

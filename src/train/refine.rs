@@ -150,11 +150,7 @@ mod tests {
         let space = Space::ndc(&cam, 1.0);
         let field = crate::nn::field::small_hash_field(5, 9, 2.0);
         let before = field.clone();
-        let fields = Fields {
-            coarse: &field,
-            fine: &field,
-            shared: true,
-        };
+        let fields = Fields::new(&field, None);
         let sampling = Sampling {
             coarse: 16,
             fine: 0,

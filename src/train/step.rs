@@ -93,11 +93,7 @@ mod tests {
         }
 
         fn fields(&self) -> Fields<'_> {
-            Fields {
-                coarse: &self.field,
-                fine: &self.field,
-                shared: true,
-            }
+            Fields::new(&self.field, None)
         }
 
         /// The loss of a fixed batch (seeded pixels, two correspondences) at the three poses.

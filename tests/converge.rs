@@ -10,15 +10,20 @@
 //!
 //! What is asserted, measured in the reference camera's frame (the run's world frame):
 //! - the Sim(3) ATE of the camera centres is at most 2 % of the camera path's extent;
-//! - the mean rotation error is at most 2.5 degrees. This is short of the 1 degree: the
-//!   cameras keep a toe-in rotation that stands in for part of their baseline (see the README);
+//! - the mean rotation error is at most 1 degree. Adam alone does not get there: the cameras
+//!   keep a toe-in rotation that stands in for part of their baseline (seed 0 without the
+//!   polish: 1.86 %, 1.32 degrees). Every 300 steps the epipolar polish
+//!   (`pose_net.epipolar_every`, `sanerf::train::polish`) moves them to the minimum of the
+//!   epipolar constraint over all training correspondences, a loss with no depth in it, and the
+//!   next 100 steps leave them there while the field's relief catches up;
 //! - each trained camera, registered afresh by PnP against the trained field (as test views are
 //!   under per-frame poses), lands within 0.5 degrees and 10 % of the path of its trained pose.
 //!
-//! The run is deterministic (seed 0: ATE 1.86 %, rotation 1.32 degrees, in 1500 steps; 1.79 %
-//! and 1.28 before the fine pass reused the coarse samples, which sums the same gradients in
-//! another order). Other seeds of the same schedule, measured once each before that change:
-//! seed 1 gives 3.7 % and 0.62 degrees, seed 2 3.0 % and 0.89 degrees; both fail the ATE bound.
+//! The run is deterministic (seed 0: ATE 1.35 %, rotation 0.30 degrees, in 1500 steps).
+//! Seeds 1, 2 and 3 of the same schedule give 1.53 % and 0.34 degrees, 1.66 % and 0.31, 1.53 %
+//! and 0.27. The ablation of L_3D (`loss.beta = 0`) fails: 34.9 % and 3.36 degrees (4.0 % and
+//! 2.33 without the polish): the polish needs L_3D, which keeps the field's relief honest
+//! between polishes.
 //!
 //! A second test starts the poses at the truth (`pose_net.start = "reference"`) and checks that
 //! the same schedule keeps them: what it moves them by is the bias of the model and its loss,
@@ -52,6 +57,8 @@ test_every = 0
 kind = "per_frame"
 lr = 3e-3
 decay_steps = 1000
+epipolar_every = 300
+epipolar_hold = 100
 
 [ray_batch]
 rays_per_image = 64
@@ -183,13 +190,13 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
         100.0 * e.ate_ratio
     );
     assert!(
-        e.rotation_deg <= 2.5,
-        "mean rotation error {:.2} deg (at most 2.5)",
+        e.rotation_deg <= 1.0,
+        "mean rotation error {:.2} deg (at most 1)",
         e.rotation_deg
     );
 
     // Registration, which gives test views their poses, agrees with training (seed 0: up to
-    // 0.38 deg and 8.0 % of the trained path, from 15-37 matches of a 96x72 view).
+    // 0.37 deg and 5.3 % of the trained path, from 15-37 matches of a 96x72 view).
     let (rot, pos) = registration_errors(&run);
     assert!(
         rot <= 0.5 && pos <= 0.1,
@@ -212,19 +219,17 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
 }
 
 /// The true poses are nearly a fixed point of the loss: started at the reference poses, the
-/// same schedule turns them by a fifth of the random start's rotation error. What it moves them
-/// by is the model's own bias (seed 0: 0.24 degrees mean rotation, ATE 2.0 % of the path; the
-/// same start with beta = 0 drifts to 2.45 degrees and 13 %, so L_3D is what holds them).
-/// Before the intervals took the direction's length (`render::batch`), the same start drifted
-/// to 0.58 degrees in 1000 steps.
+/// same schedule (the polishes included) moves them by the model's own bias, which bounds what
+/// any start can reach (seed 0: 0.16 degrees mean rotation, ATE 1.1 % of the path; without the
+/// polish 0.24 degrees and 2.0 %; with beta = 0 and no polish they drift to 2.45 degrees and 13 %).
 #[test]
 fn the_reference_poses_stay_close_to_where_they_start() {
     let dir = temp_dir("converge_start");
     let run = train(&dir, &["--set", "pose_net.start=\"reference\""]);
     let e = errors(&run);
     assert!(
-        e.ate_ratio <= 0.025 && e.rotation_deg <= 0.5,
-        "from the reference poses: ATE {:.2} % of the path (at most 2.5 %), mean rotation {:.2} deg (at most 0.5)",
+        e.ate_ratio <= 0.02 && e.rotation_deg <= 0.3,
+        "from the reference poses: ATE {:.2} % of the path (at most 2 %), mean rotation {:.2} deg (at most 0.3)",
         100.0 * e.ate_ratio,
         e.rotation_deg
     );

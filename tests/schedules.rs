@@ -13,7 +13,7 @@ fn schedules_build_without_ambiguities() {
     world.insert_resource(McapLog::new(LogTarget::Memory, RunMetadata::default()));
     world.insert_resource(RunPlan::default());
     world.insert_resource(RunStatus::default());
-    for (mut schedule, systems) in [(preprocess_schedule(), 3), (train_schedule(), 5)] {
+    for (mut schedule, systems) in [(preprocess_schedule(), 3), (train_schedule(), 6)] {
         // ambiguity_detection is LogLevel::Error, so an ambiguity fails the build.
         schedule
             .initialize(&mut world)
@@ -23,8 +23,8 @@ fn schedules_build_without_ambiguities() {
             "{:?} has ambiguities",
             schedule.label()
         );
-        // One system per stage, plus the sync points bevy inserts after `Commands`.
-
+        // One system per stage (pose_net has two: the epipolar polish, then the forward
+        // pass), plus the sync points bevy inserts after `Commands`.
         let stages = schedule
             .systems()
             .unwrap()

@@ -112,6 +112,50 @@ fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {
     );
 }
 
+/// The same with per-frame poses and an epipolar polish at step 3, the step the split run
+/// resumes at: the polish runs once, in either run, and its hold counts on across the resume.
+#[test]
+fn a_resume_at_an_epipolar_polish_equals_an_uninterrupted_run() {
+    let dir = temp_dir("train_resume_polish");
+    let polish = [
+        "--set",
+        "pose_net.kind=\"per_frame\"",
+        "--set",
+        "pose_net.epipolar_every=3",
+        "--set",
+        "pose_net.epipolar_hold=2",
+    ];
+    let whole = dir.join("whole");
+    // The polish reports itself at the info level.
+    let run = |rd: &Path, extra: &[&str]| {
+        ok(smoke_command(1, rd, extra)
+            .env("RUST_LOG", "info")
+            .output()
+            .unwrap())
+    };
+    let out = run(&whole, &polish);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(log.matches("epipolar polish of").count(), 1, "{log}");
+    let split = dir.join("split");
+    let mut first = polish.to_vec();
+    first.extend(["--set", "run.steps=3"]);
+    run(&split, &first);
+    let mut resume = polish.to_vec();
+    resume.push("--resume");
+    let out = run(&split, &resume);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(log.matches("epipolar polish of").count(), 1, "{log}");
+    let (a, b) = (state(&whole, 6), state(&split, 6));
+    assert!(
+        a == b,
+        "a run resumed at the polish differs from an uninterrupted one"
+    );
+    assert!(
+        state(&whole, 3).frame_poses != a.frame_poses,
+        "the polish and the steps after its hold left the poses where they were"
+    );
+}
+
 #[test]
 fn a_divergence_stops_cleanly_and_a_lower_rate_resumes() {
     let dir = temp_dir("train_nan");

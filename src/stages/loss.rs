@@ -37,7 +37,8 @@ pub struct LossConfig {
     pub decay_rate: f32,
     /// Steps per `decay_rate` factor (0: no decay).
     pub decay_steps: u64,
-    /// Cut the gradient into the poses (an ablation: poses then never move).
+    /// Cut the gradient into the poses (an ablation: poses then never move; nor does the
+    /// epipolar polish move them).
     pub freeze_poses: bool,
 }
 
@@ -198,8 +199,11 @@ fn loss_system(
     let state = &mut trainer.0;
     let lr = state.coarse_adam.first().map_or(0.0, |a| a.lr());
     match (&poses.source, &mut state.frame_poses) {
-        (PoseSource::PerFrame, Some(fp)) => fp.adam.step(&mut fp.params, &pose_grads[0]),
-        (PoseSource::PerFrame, None) => {}
+        (PoseSource::PerFrame, Some(fp)) if !pose_cfg.holds_poses_at(step.0) => {
+            fp.adam.step(&mut fp.params, &pose_grads[0]);
+        }
+        // Held after an epipolar polish (or, without per-frame poses, nothing to move).
+        (PoseSource::PerFrame, _) => {}
         (PoseSource::Net(_), _) => {
             for ((p, a), gr) in pose_net_params(&mut state.pose_net)
                 .into_iter()

@@ -15,6 +15,7 @@ use crate::channels::camera_frame;
 use crate::geom::pose::{Pose6, compose};
 use crate::nn::adam::AdamConfig;
 use crate::nn::pose_net::{Init, PoseNetCache};
+use crate::train::polish::{bearing_matches, polish};
 use crate::train::state::{predict, rows};
 
 /// Topic of the step's two predicted transforms.
@@ -48,6 +49,17 @@ pub struct PoseNetConfig {
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
     /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses.
     pub known_poses: bool,
+    /// `per_frame`: every this many steps (0: never), before the step, move every training
+    /// camera to the minimum of the epipolar constraint over all training correspondences,
+    /// by Levenberg-Marquardt from where training has brought it (ours, not the paper's).
+    pub epipolar_every: u64,
+    /// Levenberg-Marquardt steps of each epipolar polish.
+    pub epipolar_steps: usize,
+    /// Steps after each epipolar polish in which the poses stay where it put them, while the
+    /// field's relief catches up with them (without, the stale field pulls them back).
+    pub epipolar_hold: u64,
+    /// Huber threshold of the epipolar polish, pixels.
+    pub epipolar_huber_px: f64,
 }
 
 impl Default for PoseNetConfig {
@@ -63,6 +75,10 @@ impl Default for PoseNetConfig {
             spread: 0.01,
             start: PoseStart::Random,
             known_poses: false,
+            epipolar_every: 0,
+            epipolar_steps: 30,
+            epipolar_hold: 100,
+            epipolar_huber_px: 2.0,
         }
     }
 }
@@ -90,6 +106,18 @@ pub enum PoseModel {
 }
 
 impl PoseNetConfig {
+    /// Whether the epipolar polish runs before `step`.
+    pub fn polishes_at(&self, step: u64) -> bool {
+        self.epipolar_every > 0 && step > 0 && step.is_multiple_of(self.epipolar_every)
+    }
+
+    /// Whether `step` leaves the poses where the last epipolar polish put them.
+    pub fn holds_poses_at(&self, step: u64) -> bool {
+        self.epipolar_every > 0
+            && step >= self.epipolar_every
+            && step % self.epipolar_every < self.epipolar_hold
+    }
+
     /// The pose net's Adam settings.
     pub fn adam(&self) -> AdamConfig {
         AdamConfig {
@@ -125,6 +153,18 @@ impl PoseNetConfig {
         }
         if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
             return Err(("pose_net.decay_rate".into(), "must be in (0, 1]".into()));
+        }
+        if !(self.epipolar_huber_px.is_finite() && self.epipolar_huber_px > 0.0) {
+            return Err((
+                "pose_net.epipolar_huber_px".into(),
+                "must be a finite number > 0".into(),
+            ));
+        }
+        if self.epipolar_every > 0 && self.kind != PoseModel::PerFrame {
+            return Err((
+                "pose_net.epipolar_every".into(),
+                "the epipolar polish needs pose_net.kind = \"per_frame\"".into(),
+            ));
         }
         if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
             return Err((
@@ -201,6 +241,36 @@ pub fn frame_transforms(
     }
 }
 
+/// Before the step's forward pass, at `epipolar_every`: the epipolar polish of the per-frame
+/// poses ([`polish`]), with their Adam momentum cleared.
+fn epipolar_polish_system(
+    cfg: Res<PoseNetConfig>,
+    setup: Res<TrainSetup>,
+    mut trainer: ResMut<Trainer>,
+    step: Res<Step>,
+    loss: Res<super::loss::LossConfig>,
+) {
+    let s = &setup.setup;
+    if !cfg.polishes_at(step.0) || loss.freeze_poses {
+        return;
+    }
+    let Some(fp) = &mut trainer.0.frame_poses else {
+        return;
+    };
+    let matches = bearing_matches(s);
+    let r = polish(fp, s, &matches, cfg.epipolar_huber_px, cfg.epipolar_steps);
+    // The momentum pointed where training was taking the poses before they moved.
+    fp.adam.m.fill(0.0);
+    log::info!(
+        "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps",
+        step.0,
+        matches.len(),
+        r.rms_px_before,
+        r.rms_px_after,
+        r.steps
+    );
+}
+
 fn pose_net_system(
     mut commands: Commands,
     cfg: Res<PoseNetConfig>,
@@ -268,11 +338,15 @@ fn pose_net_system(
     Ok(())
 }
 
-/// Adds the stage's system to `schedule` (the `TrainStep` schedule).
+/// Adds the stage's systems to `schedule` (the `TrainStep` schedule): the epipolar polish,
+/// then the forward pass.
 pub fn add_to(schedule: &mut Schedule) {
     schedule.add_systems(
-        pose_net_system
-            .pipe(record_outcome(Stage::PoseNet))
+        (
+            epipolar_polish_system,
+            pose_net_system.pipe(record_outcome(Stage::PoseNet)),
+        )
+            .chain()
             .in_set(Stage::PoseNet)
             .run_if(stage_enabled(Stage::PoseNet)),
     );

@@ -4,6 +4,7 @@
 
 pub mod eval;
 pub mod loss;
+pub mod polish;
 pub mod rays;
 pub mod refine;
 pub mod register;

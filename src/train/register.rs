@@ -2,13 +2,16 @@
 //! SfM registers a new image: the 3D points of its SIFT correspondences are read off the field
 //! along the rays of an already posed view (the expected point of each ray), and the view's
 //! world_from_camera is solved from those 2D-3D matches by PnP inside RANSAC (OpenCV's
-//! `solvePnPRansac`). Nothing here trains: the field and the other poses are only read.
+//! `solvePnPRansac`), then polished by the epipolar constraint of those correspondences with
+//! the posed views ([`polish_view`]). Nothing here trains: the field and the other poses are
+//! only read.
 
 use glam::{Affine3A, Mat3, Vec3};
 use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
 use super::eval::render_pixels;
+use super::polish::polish_view;
 use super::rays::Space;
 use super::state::{Setup, TrainState, current_poses};
 use crate::geom::Pinhole;
@@ -184,7 +187,7 @@ pub fn register_unposed(
         let source = [0, 3 - k]
             .into_iter()
             .find_map(|s| poses[t.frames[s]].map(|pose| (s, pose)));
-        let result = match source {
+        let mut result = match source {
             None => Err(RegisterError::NoPosedAnchor),
             Some((s, pose)) => {
                 let pixels: Vec<[f32; 2]> = t.correspondences.iter().map(|c| c[s]).collect();
@@ -204,7 +207,8 @@ pub fn register_unposed(
                 solve_pnp(&world, &image, &setup.cameras[*frame])
             }
         };
-        if let Ok(r) = &result {
+        if let Ok(r) = &mut result {
+            polish_view(setup, t, k, poses, &mut r.pose);
             poses[*frame] = Some(r.pose);
         }
         out.push((*frame, result));

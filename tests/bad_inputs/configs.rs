@@ -71,6 +71,26 @@ fn bad_configs_fail_cleanly() {
             ),
         ),
         c(
+            "an epipolar polish of the CNN's poses",
+            "pose_net.epipolar_every".into(),
+            args(
+                p("c4e", good_scene, "\n[pose_net]\nepipolar_every = 100"),
+                &[],
+            ),
+        ),
+        c(
+            "a negative epipolar Huber threshold",
+            "pose_net.epipolar_huber_px".into(),
+            args(
+                p(
+                    "c4h",
+                    good_scene,
+                    "\n[pose_net]\nkind = \"per_frame\"\nepipolar_huber_px = -1.0",
+                ),
+                &[],
+            ),
+        ),
+        c(
             "no rays per image",
             "ray_batch.rays_per_image".into(),
             args(

@@ -29,3 +29,42 @@ pub mod train;
 /// 4000 steps took 105 million minor page faults.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mimalloc's `mi_option_purge_delay` (the 16th of `mi_option_e` in mimalloc.h, v3, the
+/// version that libmimalloc-sys builds by default), which libmimalloc-sys does not name.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps the memory that the process frees for its next allocations instead of returning it
+/// to the kernel. mimalloc by default hands a freed page back after a second, about one
+/// hash-grid training step, so that steps faulted their large buffers (the table gradient,
+/// the kept encodings, the activations) back in page by page: 28 000 page faults in 8 steps of
+/// `sanerf-bench train-step --field hashgrid --threads 1`, and 7 % of the step time (alternating
+/// runs with and without). The resident size stays at the peak, which a training run reaches at
+/// every step anyway. The binaries call it first.
+pub fn retain_freed_memory() {
+    #[expect(unsafe_code, reason = "setting a mimalloc option is an FFI call")]
+    // SAFETY: `mi_option_set` stores an integer in mimalloc's option table (an atomic write);
+    // -1 is the documented "never purge" value of this option.
+    unsafe {
+        libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    #[expect(unsafe_code, reason = "reading mimalloc options is an FFI call")]
+    fn the_purge_delay_option_is_the_one_mimalloc_documents() {
+        use libmimalloc_sys::{mi_option_get, mi_option_use_numa_nodes};
+        assert_eq!(super::MI_OPTION_PURGE_DELAY + 1, mi_option_use_numa_nodes);
+        // SAFETY: `mi_option_get` reads mimalloc's option table.
+        let (delay, numa) = unsafe {
+            (
+                mi_option_get(super::MI_OPTION_PURGE_DELAY),
+                mi_option_get(mi_option_use_numa_nodes),
+            )
+        };
+        // Their defaults in mimalloc.h (v3): 1000 ms and 0.
+        assert_eq!((delay, numa), (1000, 0), "option 15 is not purge_delay");
+    }
+}

@@ -118,6 +118,7 @@ pub fn tool_main<A: clap::Parser, T>(
     work: impl FnOnce(&A) -> anyhow::Result<T>,
     done: impl FnOnce(&A, T),
 ) -> std::process::ExitCode {
+    crate::retain_freed_memory();
     let args = match A::try_parse() {
         Ok(a) => a,
         Err(e) => {

@@ -406,6 +406,7 @@ fn bench_pose_net(
 }
 
 fn main() -> std::process::ExitCode {
+    sanerf::retain_freed_memory();
     let args = Args::parse();
     let result = match args.bench {
         Bench::TrainStep {

@@ -61,6 +61,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    sanerf::retain_freed_memory();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {

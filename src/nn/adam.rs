@@ -2,7 +2,12 @@
 //! decay `lr(step) = lr * decay_rate^(step / decay_steps)`, as nerf-pytorch schedules it
 //! (`lrate * 0.1^(step / (lrate_decay * 1000))`).
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Parameters per parallel task of [`Adam::step`]: every element's update is its own, so the
+/// result does not depend on the split.
+const CHUNK: usize = 1 << 15;
 
 /// Settings of one parameter group.
 #[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
@@ -79,16 +84,18 @@ impl Adam {
         let c = self.config;
         let t = self.step as i32;
         let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
-        for (((p, g), m), v) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-        {
-            *m = c.beta1 * *m + (1.0 - c.beta1) * g;
-            *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
-            *p -= lr * (*m / bc1) / ((*v / bc2).sqrt() + c.eps);
-        }
+        params
+            .par_chunks_mut(CHUNK)
+            .zip(grads.par_chunks(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| {
+                for (((p, g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
+                    *m = c.beta1 * *m + (1.0 - c.beta1) * g;
+                    *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
+                    *p -= lr * (*m / bc1) / ((*v / bc2).sqrt() + c.eps);
+                }
+            });
     }
 }
 

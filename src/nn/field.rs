@@ -264,7 +264,7 @@ impl Field {
 
     /// The gradient of a batch from `d_sigma` and `d_rgb` at `points` (recomputing the forward).
     pub fn backward(&self, points: &[Vec3], d_sigma: &[f32], d_rgb: &[Vec3]) -> BatchGrad {
-        self.backward_encoded(points, &[], d_sigma, d_rgb, true)
+        self.backward_encoded(points, Vec::new(), d_sigma, d_rgb, true)
     }
 
     /// The backward pass from `enc`, the points' encoding as [`Field::forward_encoded`] kept
@@ -273,7 +273,7 @@ impl Field {
     pub fn backward_encoded(
         &self,
         points: &[Vec3],
-        enc: &[f32],
+        enc: Vec<f32>,
         d_sigma: &[f32],
         d_rgb: &[Vec3],
         params: bool,
@@ -281,7 +281,7 @@ impl Field {
         let enc = if enc.is_empty() {
             self.encode(points)
         } else {
-            enc.to_vec()
+            enc
         };
         let tape = self.run(points, enc, true);
         let n = points.len();

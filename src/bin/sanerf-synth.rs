@@ -40,6 +40,7 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
+    sanerf::retain_freed_memory();
     let a = Args::parse();
     let scene = Scene::new(SceneSpec {
         views: a.views,

@@ -8,7 +8,7 @@
 //! itself it does not: with tiny baselines the solve stalls in other minima (the test in
 //! `geom::epipolar_solve`), so the polish comes after training has set the baselines.
 
-use glam::{Affine3A, DAffine3};
+use glam::{Affine3A, DAffine3, DVec3};
 
 use super::state::{FramePoses, Setup, TripletView};
 use crate::geom::affine_f64;
@@ -17,6 +17,11 @@ use crate::geom::rays::camera_direction;
 
 /// The fewest matches a registered view is polished from.
 const MIN_VIEW_MATCHES: usize = 8;
+
+/// The camera-frame bearing of correspondence `c` in triplet `t`'s frame `k`.
+fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3 {
+    camera_direction(&setup.cameras[t.frames[k]], c[k][0], c[k][1]).as_dvec3()
+}
 
 /// Moves `pose`, a view's registered world_from_camera (`t.frames[k]` is the view), to the
 /// epipolar minimum of its correspondences in triplet `t` with those of the triplet's other
@@ -30,9 +35,6 @@ pub fn polish_view(
     pose: &mut Affine3A,
 ) -> Option<SolveReport> {
     let frame = t.frames[k];
-    let bearing = |c: &[[f32; 2]; 3], s: usize| {
-        camera_direction(&setup.cameras[t.frames[s]], c[s][0], c[s][1]).as_dvec3()
-    };
     let others: Vec<usize> = (0..3)
         .filter(|s| *s != k && poses[t.frames[*s]].is_some())
         .collect();
@@ -42,7 +44,7 @@ pub fn polish_view(
         .flat_map(|c| {
             others.iter().map(move |s| BearingMatch {
                 cameras: [frame, t.frames[*s]],
-                bearings: [bearing(c, k), bearing(c, *s)],
+                bearings: [bearing(setup, t, c, k), bearing(setup, t, c, *s)],
             })
         })
         .collect();
@@ -68,14 +70,10 @@ pub fn bearing_matches(setup: &Setup) -> Vec<BearingMatch> {
     let mut out = Vec::new();
     for t in &setup.train_triplets {
         for c in &t.correspondences {
-            let bearing = |k: usize| {
-                let cam = &setup.cameras[t.frames[k]];
-                camera_direction(cam, c[k][0], c[k][1]).as_dvec3()
-            };
             for (a, b) in [(0, 1), (1, 2), (0, 2)] {
                 out.push(BearingMatch {
                     cameras: [t.frames[a], t.frames[b]],
-                    bearings: [bearing(a), bearing(b)],
+                    bearings: [bearing(setup, t, c, a), bearing(setup, t, c, b)],
                 });
             }
         }

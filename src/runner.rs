@@ -458,11 +458,18 @@ fn train(
                 f.run.seed,
                 f.pose_net.adam(),
             );
-            if f.pose_net.start == crate::stages::pose_net::PoseStart::Reference {
+            // Known poses start there too, so that the run's poses (and sanerf-eval's) are
+            // the ones the field was trained at.
+            let known = f.pose_net.known_poses;
+            if known || f.pose_net.start == crate::stages::pose_net::PoseStart::Reference {
                 let started = world
                     .get_resource::<crate::stages::ingest::ReferencePoses>()
                     .map(|r| fp.start_at(&r.poses, setup.setup.reference));
-                let needs = "which pose_net.start = \"reference\" needs";
+                let needs = if known {
+                    "which pose_net.known_poses needs"
+                } else {
+                    "which pose_net.start = \"reference\" needs"
+                };
                 let why = match started {
                     Some(Ok(())) => None,
                     Some(Err(k)) => Some(format!("camera {k} has no reference pose, {needs}")),

@@ -3,8 +3,9 @@
 //!
 //! The scene is `sanerf::synth`'s default: 8 views at 96x72 of a textured wall and spheres,
 //! whose poses are known exactly. The poses are `pose_net.kind = "per_frame"` (six free
-//! parameters per camera, from a seeded random start of +-0.01); the paper's CNN pose net does
-//! not reach these errors in this budget (see the README's status). Every other part of the
+//! parameters per camera, from a seeded random start of +-0.01); a third test runs the paper's
+//! CNN pose net, which reaches these errors only with the epipolar polish and a fit of the net
+//! to the polished poses. Every other part of the
 //! loop is the real one: SIFT triplets, the reference frame, rays, NDC, the hash grid, rendering,
 //! `alpha L_pr + beta L_3D`, and Adam.
 //!
@@ -230,6 +231,38 @@ fn the_reference_poses_stay_close_to_where_they_start() {
     assert!(
         e.ate_ratio <= 0.02 && e.rotation_deg <= 0.3,
         "from the reference poses: ATE {:.2} % of the path (at most 2 %), mean rotation {:.2} deg (at most 0.3)",
+        100.0 * e.ate_ratio,
+        e.rotation_deg
+    );
+}
+
+/// The paper's CNN pose net converges too when the epipolar polish moves its poses and the net
+/// is then fitted to them (`pose_net.epipolar_fit_passes`, ours). Polished as early as step 300,
+/// its poses (ATE 14 % of the path then; per-frame poses are at 8 % by step 200) land in a
+/// wrong epipolar minimum (0.257 px against 0.211 px, ATE 36 %), so its polish comes every 500
+/// steps (with 30 fitting passes). Seed 0: 1.80 % and 0.36 degrees, 500 steps after the last
+/// polish; seeds 1 and 2: 1.57 % and 0.23, 1.43 % and 0.29. Without the polish the same
+/// schedule leaves it at 7.9 % and 2.35 degrees.
+#[test]
+fn the_cnn_pose_net_converges_with_the_epipolar_polish() {
+    let dir = temp_dir("converge_cnn");
+    let run = train(
+        &dir,
+        &[
+            "--set",
+            "pose_net.kind=\"cnn\"",
+            "--set",
+            "pose_net.lr=5e-4",
+            "--set",
+            "pose_net.epipolar_every=500",
+            "--set",
+            "pose_net.epipolar_fit_passes=30",
+        ],
+    );
+    let e = errors(&run);
+    assert!(
+        e.ate_ratio <= 0.02 && e.rotation_deg <= 1.0,
+        "CNN pose net: ATE {:.2} % of the path (at most 2 %), mean rotation {:.2} deg (at most 1)",
         100.0 * e.ate_ratio,
         e.rotation_deg
     );

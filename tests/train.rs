@@ -112,18 +112,28 @@ fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {
     );
 }
 
-/// The same with per-frame poses and an epipolar polish at step 3, the step the split run
-/// resumes at: the polish runs once, in either run, and its hold counts on across the resume.
+/// The same with an epipolar polish at step 3, the step the split run resumes at, for
+/// per-frame poses and for the pose net (which the polish then fits to its poses): the polish
+/// runs once, in either run, and its hold counts on across the resume.
 #[test]
 fn a_resume_at_an_epipolar_polish_equals_an_uninterrupted_run() {
-    let dir = temp_dir("train_resume_polish");
+    for kind in ["per_frame", "cnn"] {
+        resume_at_polish(kind);
+    }
+}
+
+fn resume_at_polish(kind: &str) {
+    let dir = temp_dir(&format!("train_resume_polish_{kind}"));
+    let kind = format!("pose_net.kind=\"{kind}\"");
     let polish = [
         "--set",
-        "pose_net.kind=\"per_frame\"",
+        &kind,
         "--set",
         "pose_net.epipolar_every=3",
         "--set",
         "pose_net.epipolar_hold=2",
+        "--set",
+        "pose_net.epipolar_fit_passes=2",
     ];
     let whole = dir.join("whole");
     // The polish reports itself at the info level.
@@ -148,11 +158,12 @@ fn a_resume_at_an_epipolar_polish_equals_an_uninterrupted_run() {
     let (a, b) = (state(&whole, 6), state(&split, 6));
     assert!(
         a == b,
-        "a run resumed at the polish differs from an uninterrupted one"
+        "{kind}: a run resumed at the polish differs from an uninterrupted one"
     );
+    let before = state(&whole, 3);
     assert!(
-        state(&whole, 3).frame_poses != a.frame_poses,
-        "the polish and the steps after its hold left the poses where they were"
+        before.frame_poses != a.frame_poses || before.pose_net != a.pose_net,
+        "{kind}: the polish and the steps after its hold left the poses where they were"
     );
 }
 

@@ -180,8 +180,11 @@ fn loss_system(
     if cfg.freeze_poses || pose_cfg.known_poses {
         d_out = [0.0; 12];
     }
+    let held = pose_cfg.holds_poses_at(step.0);
     let pose_grads = match &poses.source {
-        PoseSource::Net(cache) => state.pose_net.backward(cache, &d_out).into_tensors(),
+        PoseSource::Net(cache) if !held => state.pose_net.backward(cache, &d_out).into_tensors(),
+        // Held: the net does not move, so its backward pass is not needed.
+        PoseSource::Net(_) => Vec::new(),
         PoseSource::PerFrame => {
             let [_, i, j] = poses.frames;
             let fp = state.frame_poses.as_ref();
@@ -199,12 +202,12 @@ fn loss_system(
     let state = &mut trainer.0;
     let lr = state.coarse_adam.first().map_or(0.0, |a| a.lr());
     match (&poses.source, &mut state.frame_poses) {
-        (PoseSource::PerFrame, Some(fp)) if !pose_cfg.holds_poses_at(step.0) => {
+        (PoseSource::PerFrame, Some(fp)) if !held => {
             fp.adam.step(&mut fp.params, &pose_grads[0]);
         }
         // Held after an epipolar polish (or, without per-frame poses, nothing to move).
         (PoseSource::PerFrame, _) => {}
-        (PoseSource::Net(_), _) => {
+        (PoseSource::Net(_), _) if !held => {
             for ((p, a), gr) in pose_net_params(&mut state.pose_net)
                 .into_iter()
                 .zip(&mut state.pose_adam)
@@ -213,6 +216,8 @@ fn loss_system(
                 a.step(p, gr);
             }
         }
+        // Held after an epipolar polish and the pose net's fit to it.
+        (PoseSource::Net(_), _) => {}
     }
     for ((p, a), gr) in state
         .coarse

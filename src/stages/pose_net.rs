@@ -15,8 +15,8 @@ use crate::channels::camera_frame;
 use crate::geom::pose::{Pose6, compose};
 use crate::nn::adam::AdamConfig;
 use crate::nn::pose_net::{Init, PoseNetCache};
-use crate::train::polish::{bearing_matches, polish};
-use crate::train::state::{predict, rows};
+use crate::train::polish::{bearing_matches, polish, polish_net};
+use crate::train::state::{current_poses, predict, rows};
 
 /// Topic of the step's two predicted transforms.
 pub const TF_TOPIC: &str = "/pose_net/tf";
@@ -47,11 +47,14 @@ pub struct PoseNetConfig {
     /// how far training moves the true poses measures the bias of the model and its loss.
     pub start: PoseStart,
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
-    /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses.
+    /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses
+    /// and `kind = "per_frame"`, whose poses start at the reference and stay there.
     pub known_poses: bool,
-    /// `per_frame`: every this many steps (0: never), before the step, move every training
-    /// camera to the minimum of the epipolar constraint over all training correspondences,
-    /// by Levenberg-Marquardt from where training has brought it (ours, not the paper's).
+    /// Every this many steps (0: never), before the step, move every training camera to the
+    /// minimum of the epipolar constraint over all training correspondences, by
+    /// Levenberg-Marquardt from where training has brought it (ours, not the paper's). With
+    /// `kind = "cnn"` the pose net is then fitted to the polished poses
+    /// (`epipolar_fit_passes`).
     pub epipolar_every: u64,
     /// Levenberg-Marquardt steps of each epipolar polish.
     pub epipolar_steps: usize,
@@ -60,6 +63,10 @@ pub struct PoseNetConfig {
     pub epipolar_hold: u64,
     /// Huber threshold of the epipolar polish, pixels.
     pub epipolar_huber_px: f64,
+    /// `cnn`: passes over the training triplets that fit the pose net to the polished poses
+    /// after each epipolar polish (one Adam step per triplet and pass: a pose-net forward and
+    /// backward pass each, about 0.13 s on one core at 504x378).
+    pub epipolar_fit_passes: usize,
 }
 
 impl Default for PoseNetConfig {
@@ -79,6 +86,7 @@ impl Default for PoseNetConfig {
             epipolar_steps: 30,
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
+            epipolar_fit_passes: 30,
         }
     }
 }
@@ -160,16 +168,17 @@ impl PoseNetConfig {
                 "must be a finite number > 0".into(),
             ));
         }
-        if self.epipolar_every > 0 && self.kind != PoseModel::PerFrame {
-            return Err((
-                "pose_net.epipolar_every".into(),
-                "the epipolar polish needs pose_net.kind = \"per_frame\"".into(),
-            ));
-        }
         if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
             return Err((
                 "pose_net.start".into(),
                 "\"reference\" needs pose_net.kind = \"per_frame\"".into(),
+            ));
+        }
+        if self.known_poses && self.kind != PoseModel::PerFrame {
+            return Err((
+                "pose_net.known_poses".into(),
+                "needs pose_net.kind = \"per_frame\" (the run's poses are then the known ones)"
+                    .into(),
             ));
         }
         Ok(())
@@ -242,7 +251,8 @@ pub fn frame_transforms(
 }
 
 /// Before the step's forward pass, at `epipolar_every`: the epipolar polish of the per-frame
-/// poses ([`polish`]), with their Adam momentum cleared.
+/// poses ([`polish`]), or of the pose net's ([`polish_net`]), with the Adam momentum of the
+/// poses cleared.
 fn epipolar_polish_system(
     cfg: Res<PoseNetConfig>,
     setup: Res<TrainSetup>,
@@ -251,13 +261,54 @@ fn epipolar_polish_system(
     loss: Res<super::loss::LossConfig>,
 ) {
     let s = &setup.setup;
-    if !cfg.polishes_at(step.0) || loss.freeze_poses {
+    if !cfg.polishes_at(step.0) || loss.freeze_poses || cfg.known_poses {
         return;
     }
-    let Some(fp) = &mut trainer.0.frame_poses else {
+    let matches = bearing_matches(s);
+    let state = &mut trainer.0;
+    let Some(fp) = &mut state.frame_poses else {
+        let poses = current_poses(state, s);
+        let settings = (
+            cfg.epipolar_huber_px,
+            cfg.epipolar_steps,
+            cfg.epipolar_fit_passes,
+        );
+        let Some((placed, r)) = polish_net(
+            &mut state.pose_net,
+            cfg.adam(),
+            s,
+            &poses,
+            &matches,
+            settings,
+        ) else {
+            log::warn!(
+                "step {}: no epipolar polish: a training camera has no pose yet",
+                step.0
+            );
+            return;
+        };
+        for (k, p) in placed.iter().enumerate() {
+            if let Some(p) = p {
+                state.poses[k] = Some(rows(p));
+            }
+        }
+        for a in &mut state.pose_adam {
+            a.m.fill(0.0);
+        }
+        log::info!(
+            "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps; pose net \
+             fitted in {} passes, output RMS {:.5} -> {:.5}",
+            step.0,
+            matches.len(),
+            r.solve.rms_px_before,
+            r.solve.rms_px_after,
+            r.solve.steps,
+            cfg.epipolar_fit_passes,
+            r.fit_rms.0,
+            r.fit_rms.1
+        );
         return;
     };
-    let matches = bearing_matches(s);
     let r = polish(fp, s, &matches, cfg.epipolar_huber_px, cfg.epipolar_steps);
     // The momentum pointed where training was taking the poses before they moved.
     fp.adam.m.fill(0.0);

@@ -10,10 +10,13 @@
 
 use glam::{Affine3A, DAffine3, DVec3};
 
-use super::state::{FramePoses, Setup, TripletView};
+use super::state::{FramePoses, Setup, TripletView, pose_net_params, predict};
 use crate::geom::affine_f64;
 use crate::geom::epipolar_solve::{BearingMatch, SolveReport, solve};
+use crate::geom::pose::Pose6;
 use crate::geom::rays::camera_direction;
+use crate::nn::adam::{Adam, AdamConfig};
+use crate::nn::pose_net::{OUTPUTS, PoseNet};
 
 /// The fewest matches a registered view is polished from.
 const MIN_VIEW_MATCHES: usize = 8;
@@ -102,4 +105,113 @@ pub fn polish(
     // Every frame has a pose, so this cannot fail.
     let _ = poses.start_at(&placed, setup.reference);
     report
+}
+
+/// What [`polish_net`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetPolishReport {
+    /// The epipolar solve's report.
+    pub solve: SolveReport,
+    /// RMS difference of the pose net's twelve outputs (translations and Euler radians) from
+    /// the polished relative poses over every training triplet: before the fit, and in its
+    /// last pass.
+    pub fit_rms: (f32, f32),
+}
+
+/// The epipolar polish of the pose net's poses (`pose_net.kind = "cnn"`). Every training
+/// camera's current pose (`poses`, from [`super::state::current_poses`]) moves to the epipolar
+/// minimum as [`polish`] moves per-frame poses, the reference fixed; then the pose net is
+/// fitted to the polished poses: `passes` passes over the training triplets, in order, each
+/// triplet one step of a fresh Adam (`adam`) on half the squared difference of the net's
+/// outputs from the triplet's polished relative poses. Returns the polished poses (`None`
+/// where `poses` has none, and for test views), the anchors of the steps that follow; `None`
+/// alone, with nothing changed, when a training camera has no pose yet.
+pub fn polish_net(
+    net: &mut PoseNet,
+    adam: AdamConfig,
+    setup: &Setup,
+    poses: &[Option<Affine3A>],
+    matches: &[BearingMatch],
+    (huber_px, steps, passes): (f64, usize, usize),
+) -> Option<(Vec<Option<Affine3A>>, NetPolishReport)> {
+    let train = |k: usize| !setup.is_test[k];
+    let mut world = Vec::with_capacity(poses.len());
+    for (k, p) in poses.iter().enumerate() {
+        match p {
+            Some(p) => world.push(affine_f64(p)),
+            None if train(k) => return None,
+            None => world.push(DAffine3::IDENTITY),
+        }
+    }
+    let focal = setup.cameras[setup.reference].fx;
+    let free: Vec<bool> = (0..world.len())
+        .map(|k| k != setup.reference && train(k))
+        .collect();
+    let solve_report = solve(&mut world, &free, matches, focal, huber_px, steps);
+    let placed: Vec<Option<Affine3A>> = world
+        .iter()
+        .enumerate()
+        .map(|(k, w)| train(k).then(|| w.as_affine3a()))
+        .collect();
+    let targets: Vec<Affine3A> = world.iter().map(DAffine3::as_affine3a).collect();
+    let fit_rms = fit_net(net, adam, setup, &targets, passes);
+    let report = NetPolishReport {
+        solve: solve_report,
+        fit_rms,
+    };
+    Some((placed, report))
+}
+
+/// Fits `net` to the relative poses of `world_from_camera` over every training triplet
+/// ([`polish_net`]); the RMS output difference before and in the last pass.
+fn fit_net(
+    net: &mut PoseNet,
+    adam: AdamConfig,
+    setup: &Setup,
+    world_from_camera: &[Affine3A],
+    passes: usize,
+) -> (f32, f32) {
+    let mut adams: Vec<Adam> = pose_net_params(net)
+        .iter()
+        .map(|p| Adam::new(adam, p.len()))
+        .collect();
+    let residual = |net: &PoseNet, t: &TripletView| {
+        let (rel, cache) = predict(net, &setup.images, t.frames);
+        let anchor_from_world = world_from_camera[t.frames[0]].inverse();
+        let mut d = [0.0f32; OUTPUTS];
+        for k in 0..2 {
+            let want =
+                Pose6::from_affine(&(anchor_from_world * world_from_camera[t.frames[k + 1]]));
+            for (i, (g, w)) in rel[k].to_array().iter().zip(want.to_array()).enumerate() {
+                d[6 * k + i] = g - w;
+            }
+        }
+        (d, cache)
+    };
+    let rms = |sq: f64, n: usize| (sq / (n * OUTPUTS).max(1) as f64).sqrt() as f32;
+    let before: f64 = setup
+        .train_triplets
+        .iter()
+        .map(|t| {
+            residual(net, t)
+                .0
+                .iter()
+                .map(|v| f64::from(v * v))
+                .sum::<f64>()
+        })
+        .sum();
+    let n = setup.train_triplets.len();
+    let mut last = before;
+    for _ in 0..passes {
+        last = 0.0;
+        for t in &setup.train_triplets {
+            let (d, cache) = residual(net, t);
+            last += d.iter().map(|v| f64::from(v * v)).sum::<f64>();
+            let grads = net.backward(&cache, &d).into_tensors();
+            for ((p, a), g) in pose_net_params(net).into_iter().zip(&mut adams).zip(&grads) {
+                a.step(p, g);
+            }
+        }
+    }
+    (rms(before, n), rms(last, n))
 }

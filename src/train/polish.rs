@@ -188,30 +188,25 @@ fn fit_net(
         }
         (d, cache)
     };
-    let rms = |sq: f64, n: usize| (sq / (n * OUTPUTS).max(1) as f64).sqrt() as f32;
+    let squares = |d: &[f32; OUTPUTS]| d.iter().map(|v| f64::from(v * v)).sum::<f64>();
     let before: f64 = setup
         .train_triplets
         .iter()
-        .map(|t| {
-            residual(net, t)
-                .0
-                .iter()
-                .map(|v| f64::from(v * v))
-                .sum::<f64>()
-        })
+        .map(|t| squares(&residual(net, t).0))
         .sum();
-    let n = setup.train_triplets.len();
     let mut last = before;
     for _ in 0..passes {
         last = 0.0;
         for t in &setup.train_triplets {
             let (d, cache) = residual(net, t);
-            last += d.iter().map(|v| f64::from(v * v)).sum::<f64>();
+            last += squares(&d);
             let grads = net.backward(&cache, &d).into_tensors();
             for ((p, a), g) in pose_net_params(net).into_iter().zip(&mut adams).zip(&grads) {
                 a.step(p, g);
             }
         }
     }
-    (rms(before, n), rms(last, n))
+    let n = (setup.train_triplets.len() * OUTPUTS).max(1) as f64;
+    let rms = |sum: f64| (sum / n).sqrt() as f32;
+    (rms(before), rms(last))
 }

@@ -71,10 +71,10 @@ fn bad_configs_fail_cleanly() {
             ),
         ),
         c(
-            "an epipolar polish of the CNN's poses",
-            "pose_net.epipolar_every".into(),
+            "known poses for the CNN",
+            "pose_net.known_poses".into(),
             args(
-                p("c4e", good_scene, "\n[pose_net]\nepipolar_every = 100"),
+                p("c4e", good_scene, "\n[pose_net]\nknown_poses = true"),
                 &[],
             ),
         ),

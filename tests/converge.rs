@@ -240,8 +240,8 @@ fn the_reference_poses_stay_close_to_where_they_start() {
 /// is then fitted to them (`pose_net.epipolar_fit_passes`, ours). Polished as early as step 300,
 /// its poses (ATE 14 % of the path then; per-frame poses are at 8 % by step 200) land in a
 /// wrong epipolar minimum (0.257 px against 0.211 px, ATE 36 %), so its polish comes every 500
-/// steps (with 30 fitting passes). Seed 0: 1.80 % and 0.36 degrees, 500 steps after the last
-/// polish; seeds 1 and 2: 1.57 % and 0.23, 1.43 % and 0.29. Without the polish the same
+/// steps (with 30 fitting passes). Seed 0: 1.90 % and 0.42 degrees, 500 steps after the last
+/// polish; seeds 1 and 2: 1.55 % and 0.21, 1.44 % and 0.29. Without the polish the same
 /// schedule leaves it at 7.9 % and 2.35 degrees.
 #[test]
 fn the_cnn_pose_net_converges_with_the_epipolar_polish() {

@@ -64,8 +64,9 @@ pub struct PoseNetConfig {
     /// Huber threshold of the epipolar polish, pixels.
     pub epipolar_huber_px: f64,
     /// `cnn`: passes over the training triplets that fit the pose net to the polished poses
-    /// after each epipolar polish (one Adam step per triplet and pass: a pose-net forward and
-    /// backward pass each, about 0.13 s on one core at 504x378).
+    /// after each epipolar polish (one Adam step per triplet and pass, the rate falling from
+    /// `lr` to a tenth of it over the fit: a pose-net forward and backward pass each, about
+    /// 0.13 s on one core at 504x378).
     pub epipolar_fit_passes: usize,
 }
 

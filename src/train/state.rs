@@ -139,7 +139,7 @@ pub fn pose_net_params(net: &mut PoseNet) -> Vec<&mut [f32]> {
         .collect()
 }
 
-fn adams(config: AdamConfig, params: Vec<&mut [f32]>) -> Vec<Adam> {
+pub(super) fn adams(config: AdamConfig, params: Vec<&mut [f32]>) -> Vec<Adam> {
     params.iter().map(|p| Adam::new(config, p.len())).collect()
 }
 

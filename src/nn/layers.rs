@@ -48,7 +48,7 @@ impl Dense {
     /// `y = x W + b` for a batch of `x.len() / inputs` rows.
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
         let rows = x.len() / self.inputs;
-        let mut y: Vec<f32> = (0..rows).flat_map(|_| self.bias.iter().copied()).collect();
+        let mut y = self.bias.repeat(rows);
         gemm(
             x,
             Layout::Normal,

@@ -112,6 +112,19 @@ pub struct BatchGrad {
     pub d_points: Vec<Vec3>,
 }
 
+/// What a backward pass forms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wanted {
+    /// The points' gradient alone (pose refinement against a frozen field).
+    Points,
+    /// The parameters' gradients and the points'.
+    All,
+    /// The parameters' gradients, and the points' unless the hash grid gives them: those come
+    /// from [`Field::accumulate_with_points`], with the table's gradient, from one lookup of
+    /// each sample's corners.
+    Deferred,
+}
+
 const SKIP_AFTER: usize = 4;
 const SIGMA_LOG_CAP: f32 = 15.0;
 
@@ -264,20 +277,22 @@ impl Field {
 
     /// The gradient of a batch from `d_sigma` and `d_rgb` at `points` (recomputing the forward).
     pub fn backward(&self, points: &[Vec3], d_sigma: &[f32], d_rgb: &[Vec3]) -> BatchGrad {
-        self.backward_encoded(points, Vec::new(), d_sigma, d_rgb, true)
+        self.backward_encoded(points, Vec::new(), d_sigma, d_rgb, Wanted::All)
     }
 
     /// The backward pass from `enc`, the points' encoding as [`Field::forward_encoded`] kept
-    /// it (empty: recomputed); the parameters' gradients only with `params` (without, `dense`
-    /// and `d_enc` come back empty: pose refinement against a frozen field needs none).
+    /// it (empty: recomputed); what it forms as `wanted` says (with [`Wanted::Points`], `dense`
+    /// and `d_enc` come back empty: pose refinement against a frozen field needs none; with
+    /// [`Wanted::Deferred`], a hash-grid field's `d_points`).
     pub fn backward_encoded(
         &self,
         points: &[Vec3],
         enc: Vec<f32>,
         d_sigma: &[f32],
         d_rgb: &[Vec3],
-        params: bool,
+        wanted: Wanted,
     ) -> BatchGrad {
+        let params = wanted != Wanted::Points;
         let enc = if enc.is_empty() {
             self.encode(points)
         } else {
@@ -327,6 +342,7 @@ impl Field {
         }
         d_enc.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
         let d_points = match &self.grid {
+            Some(_) if wanted == Wanted::Deferred => Vec::new(),
             Some(grid) => {
                 let unit: Vec<Vec3> = points.iter().map(|p| self.to_box(*p)).collect();
                 let scale = Vec3::from(self.config.box_max) - Vec3::from(self.config.box_min);
@@ -371,7 +387,27 @@ impl Field {
     /// Sums batch gradients (in order, so the result does not depend on the thread count)
     /// into tensors ordered as [`Field::params_mut`]; `points[k]` are batch `k`'s points.
     pub fn accumulate(&self, batches: &[(&[Vec3], &BatchGrad)]) -> Vec<Vec<f32>> {
+        self.sum_grads(batches, false).0
+    }
+
+    /// As [`Field::accumulate`], for batches whose backward pass was [`Wanted::Deferred`]: with
+    /// the hash grid's table gradient come each batch's point gradients, which that pass left
+    /// out, bit-identical to those that [`Wanted::All`] gives. `None` for them without a hash
+    /// grid, whose backward pass formed them.
+    pub fn accumulate_with_points(
+        &self,
+        batches: &[(&[Vec3], &BatchGrad)],
+    ) -> (Vec<Vec<f32>>, Option<Vec<Vec<Vec3>>>) {
+        self.sum_grads(batches, true)
+    }
+
+    fn sum_grads(
+        &self,
+        batches: &[(&[Vec3], &BatchGrad)],
+        with_points: bool,
+    ) -> (Vec<Vec<f32>>, Option<Vec<Vec<Vec3>>>) {
         let mut out = Vec::new();
+        let mut points = None;
         if let Some(grid) = &self.grid {
             let mut table = vec![0.0; grid.table.len()];
             let units: Vec<Vec<Vec3>> = batches
@@ -383,7 +419,14 @@ impl Field {
                 .zip(batches)
                 .map(|(u, (_, g))| (u.as_slice(), g.d_enc.as_slice()))
                 .collect();
-            grid.accumulate_table_grad(&pairs, &mut table);
+            if with_points {
+                let scale = Vec3::from(self.config.box_max) - Vec3::from(self.config.box_min);
+                let mut d = grid.backward(&pairs, &mut table);
+                d.iter_mut().flatten().for_each(|g| *g /= scale);
+                points = Some(d);
+            } else {
+                grid.accumulate_table_grad(&pairs, &mut table);
+            }
             out.push(table);
         }
         for k in 0..2 * self.layers.len() {
@@ -398,7 +441,7 @@ impl Field {
             }
             out.push(sum);
         }
-        out
+        (out, points)
     }
 }
 

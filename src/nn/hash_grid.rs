@@ -68,18 +68,19 @@ impl Target {
 /// Calls `f(i, offsets, extra)` for each point in order, where `look` gives a point's 8 table
 /// offsets and what else the kernel needs. The loads of a level's corners are random and bound
 /// by latency, so the lookups run [`AHEAD`] points early, in a ring, and each prefetches its
-/// entries of `target` (indexed by offset minus `base`) for when its point comes.
+/// entries of every `(target, base)` (indexed by offset minus `base`) for when its point comes.
 #[inline(always)]
-fn for_each_prefetched<T: Copy + Default>(
+fn for_each_prefetched<T: Copy + Default, const N: usize>(
     points: &[Vec3],
     look: impl Fn(Vec3) -> ([usize; 8], T),
-    target: Target,
-    base: usize,
+    targets: [(Target, usize); N],
     mut f: impl FnMut(usize, [usize; 8], T),
 ) {
     let fetch = |p: Vec3| {
         let l = look(p);
-        l.0.iter().for_each(|i| target.prefetch(i - base));
+        for (target, base) in targets {
+            l.0.iter().for_each(|i| target.prefetch(i - base));
+        }
         l
     };
     let mut ring = [([0usize; 8], T::default()); AHEAD];
@@ -92,6 +93,15 @@ fn for_each_prefetched<T: Copy + Default>(
             ring[i % AHEAD] = fetch(*p);
         }
         f(i, idx, extra);
+    }
+}
+
+/// Zeroes the point gradients `d` along the axes on which their points lie outside the unit
+/// cube, where the encoding clamps them.
+fn mask_outside(points: &[Vec3], d: &mut [Vec3]) {
+    for (p, d) in points.iter().zip(d) {
+        let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
+        *d *= Vec3::new(inside(p.x), inside(p.y), inside(p.z));
     }
 }
 
@@ -302,7 +312,7 @@ impl HashGrid {
                 continue;
             }
             let look = |p: Vec3| self.lookup(level, p);
-            for_each_prefetched(points, look, Target::of(&self.table), 0, |i, idx, w| {
+            for_each_prefetched(points, look, [(Target::of(&self.table), 0)], |i, idx, w| {
                 let row = &mut out[i * width..(i + 1) * width];
                 let (mut a, mut b) = (0.0f32, 0.0f32);
                 for k in 0..8 {
@@ -352,29 +362,90 @@ impl HashGrid {
                 let (idx, _, f) = self.lookup_frac(level, p);
                 (idx, f)
             };
-            for_each_prefetched(points, look, Target::of(&self.table), 0, |i, idx, f| {
-                let (g, d) = (&d_enc[i * width..(i + 1) * width], &mut out[i]);
+            for_each_prefetched(points, look, [(Target::of(&self.table), 0)], |i, idx, f| {
+                let g = &d_enc[i * width..(i + 1) * width];
                 let (ga, gb) = (lw * g[level * FEATURES], lw * g[level * FEATURES + 1]);
-                let v = idx.map(|i| ga * self.table[i] + gb * self.table[i + 1]);
-                // d/df of the trilinear sum, per axis: differences along that axis.
-                let (wx, wy, wz) = ([1.0 - f.x, f.x], [1.0 - f.y, f.y], [1.0 - f.z, f.z]);
-                let mut dd = Vec3::ZERO;
-                for (k, vk) in v.iter().enumerate() {
-                    let (bx, by, bz) = (k & 1, (k >> 1) & 1, (k >> 2) & 1);
-                    let sgn = |b: usize| if b == 1 { 1.0 } else { -1.0 };
-                    dd += *vk
-                        * Vec3::new(
-                            sgn(bx) * wy[by] * wz[bz],
-                            wx[bx] * sgn(by) * wz[bz],
-                            wx[bx] * wy[by] * sgn(bz),
-                        );
-                }
-                *d += dd * res;
+                out[i] += self.point_grad(idx, f, (ga, gb), res);
             });
         }
-        for (p, d) in points.iter().zip(&mut out) {
-            let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
-            *d *= Vec3::new(inside(p.x), inside(p.y), inside(p.z));
+        mask_outside(points, &mut out);
+        out
+    }
+
+    /// One level's part of a point's gradient: the gradient `(ga, gb)` of the level's two
+    /// features through the trilinear weights at the fraction `f` of the cell (of side
+    /// `1 / res`) whose corners are the table offsets `idx`.
+    #[inline]
+    fn point_grad(&self, idx: [usize; 8], f: Vec3, (ga, gb): (f32, f32), res: f32) -> Vec3 {
+        let v = idx.map(|i| ga * self.table[i] + gb * self.table[i + 1]);
+        // d/df of the trilinear sum, per axis: differences along that axis.
+        let (wx, wy, wz) = ([1.0 - f.x, f.x], [1.0 - f.y, f.y], [1.0 - f.z, f.z]);
+        let mut dd = Vec3::ZERO;
+        for (k, vk) in v.iter().enumerate() {
+            let (bx, by, bz) = (k & 1, (k >> 1) & 1, (k >> 2) & 1);
+            let sgn = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+            dd += *vk
+                * Vec3::new(
+                    sgn(bx) * wy[by] * wz[bz],
+                    wx[bx] * sgn(by) * wz[bz],
+                    wx[bx] * wy[by] * sgn(bz),
+                );
+        }
+        dd * res
+    }
+
+    /// [`HashGrid::backward_points`] of every `(points, d_enc)` batch, and
+    /// [`HashGrid::accumulate_table_grad`] of them all into `grad`, in one pass that looks each
+    /// point's corners up once a level (the two functions look them up once each). One rayon
+    /// task per level for both; each level's part of the points' gradients is kept apart and
+    /// the parts are summed in level order, so that both results are bit-identical to those
+    /// two functions' for any thread count.
+    pub fn backward(&self, batches: &[(&[Vec3], &[f32])], grad: &mut [f32]) -> Vec<Vec<Vec3>> {
+        let width = self.width();
+        let per_level = self.table_len() * FEATURES;
+        let total: usize = batches.iter().map(|(p, _)| p.len()).sum();
+        let parts: Vec<Vec<Vec3>> = grad
+            .par_chunks_mut(per_level)
+            .enumerate()
+            .map(|(level, g)| {
+                let lw = self.weight(level);
+                if lw == 0.0 {
+                    return Vec::new();
+                }
+                let (base, res) = (level * per_level, self.resolutions[level] as f32);
+                let targets = [(Target::of(&self.table), 0), (Target::of(g), base)];
+                let mut part = Vec::with_capacity(total);
+                for (points, d_enc) in batches {
+                    let look = |p: Vec3| {
+                        let (idx, w, f) = self.lookup_frac(level, p);
+                        (idx, (w, f))
+                    };
+                    for_each_prefetched(points, look, targets, |j, idx, (cw, f)| {
+                        let d = &d_enc[j * width..(j + 1) * width];
+                        let (ga, gb) = (lw * d[level * FEATURES], lw * d[level * FEATURES + 1]);
+                        part.push(self.point_grad(idx, f, (ga, gb), res));
+                        for k in 0..8 {
+                            let i = idx[k] - base;
+                            g[i] += cw[k] * ga;
+                            g[i + 1] += cw[k] * gb;
+                        }
+                    });
+                }
+                part
+            })
+            .collect();
+        let mut out = Vec::with_capacity(batches.len());
+        let mut first = 0;
+        for (points, _) in batches {
+            let mut d = vec![Vec3::ZERO; points.len()];
+            for part in parts.iter().filter(|p| !p.is_empty()) {
+                d.iter_mut()
+                    .zip(&part[first..first + points.len()])
+                    .for_each(|(a, b)| *a += *b);
+            }
+            mask_outside(points, &mut d);
+            first += points.len();
+            out.push(d);
         }
         out
     }
@@ -418,7 +489,7 @@ impl HashGrid {
                 let target = Target::of(g);
                 for (points, d_enc) in batches {
                     let look = |p: Vec3| self.lookup(level, p);
-                    for_each_prefetched(points, look, target, base, |j, idx, cw| {
+                    for_each_prefetched(points, look, [(target, base)], |j, idx, cw| {
                         let d = &d_enc[j * width..(j + 1) * width];
                         let (ga, gb) = (w * d[level * FEATURES], w * d[level * FEATURES + 1]);
                         for k in 0..8 {
@@ -588,5 +659,36 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_fused_backward_equals_the_two_passes_bit_for_bit() {
+        let mut g = grid(8);
+        // Some levels half open and one closed, so that weights and skips are both covered.
+        g.set_progress(0.6);
+        let mut a = points(40);
+        // Points outside the unit cube, whose clamped axes get no gradient.
+        a[3] = Vec3::new(1.2, 0.5, -0.1);
+        a[7] = Vec3::new(0.3, -0.4, 1.5);
+        let b = points(9);
+        let (da, db) = (
+            test_values(13, a.len() * g.width()),
+            test_values(14, b.len() * g.width()),
+        );
+        let batches = [(a.as_slice(), da.as_slice()), (b.as_slice(), db.as_slice())];
+        let mut two = vec![0.0; g.table.len()];
+        g.accumulate_table_grad(&batches, &mut two);
+        let separate = [g.backward_points(&a, &da), g.backward_points(&b, &db)];
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut one = vec![0.0; g.table.len()];
+            let fused = pool.install(|| g.backward(&batches, &mut one));
+            assert_eq!(one, two, "table gradient, {threads} threads");
+            assert_eq!(fused, separate, "point gradients, {threads} threads");
+        }
+        assert!(separate[0][3].x == 0.0 && separate[0][3].z == 0.0 && separate[0][3].y != 0.0);
     }
 }

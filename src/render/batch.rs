@@ -26,7 +26,7 @@ use super::volume::{
     expected_point_backward,
 };
 use crate::geom::rays::{Ray, sample_pdf, stratified};
-use crate::nn::field::{BatchGrad, Field};
+use crate::nn::field::{BatchGrad, Field, Wanted};
 use crate::rng::hash_unit;
 
 /// Rays per parallel chunk.
@@ -388,11 +388,19 @@ fn pass_backward(ray: &Ray, p: &Pass, g: &PassGrad) -> (Vec<f32>, Vec<Vec3>, Vec
     (d_sigma, d_rgb, d_o, d_d)
 }
 
+/// One field's backward pass over a chunk's rays.
+struct FieldGrad {
+    /// Its samples, ray by ray: distances, then points.
+    ts: Vec<Vec<f32>>,
+    points: Vec<Vec3>,
+    grad: BatchGrad,
+}
+
 struct ChunkGrad {
-    /// The coarse field's points and gradient (with the fine pass's, when the field is shared).
-    coarse: (Vec<Vec3>, BatchGrad),
+    /// The coarse field's (with the fine pass's, when the field is shared).
+    coarse: FieldGrad,
     /// The fine field's, when it is a field of its own.
-    fine: Option<(Vec<Vec3>, BatchGrad)>,
+    fine: Option<FieldGrad>,
     d_origin: Vec<Vec3>,
     d_direction: Vec<Vec3>,
 }
@@ -417,8 +425,7 @@ fn sample_grads(
 }
 
 /// The backward pass of `field` at each ray's samples `ts`, whose gradients are `g`; the
-/// points' gradients are carried onto the rays (`x = o + t d`: `dL/do = sum dL/dx`,
-/// `dL/dd = sum t dL/dx`).
+/// points' gradients, when `wanted` forms them here, are carried onto the rays.
 #[expect(
     clippy::too_many_arguments,
     reason = "the pieces of one chunk's backward pass"
@@ -431,21 +438,39 @@ fn field_backward(
     g: &[(Vec<f32>, Vec<Vec3>)],
     d_origin: &mut [Vec3],
     d_direction: &mut [Vec3],
-    params: bool,
-) -> (Vec<Vec3>, BatchGrad) {
+    wanted: Wanted,
+) -> FieldGrad {
     let d_sigma: Vec<f32> = g.iter().flat_map(|x| x.0.iter().copied()).collect();
     let d_rgb: Vec<Vec3> = g.iter().flat_map(|x| x.1.iter().copied()).collect();
     let pts = points(rays, ts);
-    let bg = field.backward_encoded(&pts, enc, &d_sigma, &d_rgb, params);
+    let bg = field.backward_encoded(&pts, enc, &d_sigma, &d_rgb, wanted);
+    add_point_grads(ts, &bg.d_points, d_origin, d_direction);
+    FieldGrad {
+        ts: ts.to_vec(),
+        points: pts,
+        grad: bg,
+    }
+}
+
+/// Carries the samples' point gradients `d_points` (ray by ray, at distances `ts`; none when
+/// empty) onto the rays: `x = o + t d`, so `dL/do = sum dL/dx` and `dL/dd = sum t dL/dx`.
+fn add_point_grads(
+    ts: &[Vec<f32>],
+    d_points: &[Vec3],
+    d_origin: &mut [Vec3],
+    d_direction: &mut [Vec3],
+) {
+    if d_points.is_empty() {
+        return;
+    }
     let mut i = 0;
     for (k, t) in ts.iter().enumerate() {
         for t in t {
-            d_origin[k] += bg.d_points[i];
-            d_direction[k] += *t * bg.d_points[i];
+            d_origin[k] += d_points[i];
+            d_direction[k] += *t * d_points[i];
             i += 1;
         }
     }
-    (pts, bg)
 }
 
 /// A shared field's samples of one ray, each once: the coarse ones, whose gradients gain
@@ -480,13 +505,13 @@ fn encodings(passes: &[&Pass]) -> Vec<f32> {
     passes.iter().flat_map(|p| p.enc.iter().copied()).collect()
 }
 
-/// Each chunk's gradients; the fields' parameter gradients only with `params`.
+/// Each chunk's gradients, as `wanted` says.
 fn chunk_grads(
     fields: Fields<'_>,
     rays: &[Ray],
     renders: &[RayRender],
     grads: &[RayGrad],
-    params: bool,
+    wanted: Wanted,
 ) -> Vec<ChunkGrad> {
     rays.par_chunks(CHUNK_RAYS)
         .zip(renders.par_chunks(CHUNK_RAYS))
@@ -529,7 +554,7 @@ fn chunk_grads(
                         &g_fine,
                         &mut d_origin,
                         &mut d_direction,
-                        params,
+                        wanted,
                     ));
                 }
             }
@@ -541,7 +566,7 @@ fn chunk_grads(
                 &g,
                 &mut d_origin,
                 &mut d_direction,
-                params,
+                wanted,
             );
             ChunkGrad {
                 coarse: c,
@@ -560,23 +585,60 @@ pub fn render_backward(
     renders: &[RayRender],
     grads: &[RayGrad],
 ) -> RenderGrad {
-    let chunks = chunk_grads(fields, rays, renders, grads, true);
-    let mut out = RenderGrad::default();
+    render_backward_as(fields, rays, renders, grads, Wanted::Deferred)
+}
+
+/// [`render_backward`] with the fields' backward passes forming what `wanted` says:
+/// [`Wanted::Deferred`] (a hash grid's point gradients with its table gradient) or
+/// [`Wanted::All`], which give the same gradients bit for bit.
+fn render_backward_as(
+    fields: Fields<'_>,
+    rays: &[Ray],
+    renders: &[RayRender],
+    grads: &[RayGrad],
+    wanted: Wanted,
+) -> RenderGrad {
+    let chunks = chunk_grads(fields, rays, renders, grads, wanted);
+    let sum = |field: &Field, batches: &[(&[Vec3], &BatchGrad)]| match wanted {
+        Wanted::Deferred => field.accumulate_with_points(batches),
+        _ => (field.accumulate(batches), None),
+    };
     let coarse: Vec<(&[Vec3], &BatchGrad)> = chunks
         .iter()
-        .map(|c| (c.coarse.0.as_slice(), &c.coarse.1))
+        .map(|c| (c.coarse.points.as_slice(), &c.coarse.grad))
         .collect();
-    out.coarse = fields.coarse.accumulate(&coarse);
+    let (tensors, coarse_points) = sum(fields.coarse, &coarse);
+    let mut out = RenderGrad {
+        coarse: tensors,
+        ..RenderGrad::default()
+    };
     let fine: Vec<(&[Vec3], &BatchGrad)> = chunks
         .iter()
-        .filter_map(|c| c.fine.as_ref().map(|f| (f.0.as_slice(), &f.1)))
+        .filter_map(|c| c.fine.as_ref().map(|f| (f.points.as_slice(), &f.grad)))
         .collect();
+    let mut fine_points = None;
     if !fine.is_empty() {
-        out.fine = fields.fine.accumulate(&fine);
+        (out.fine, fine_points) = sum(fields.fine, &fine);
     }
+    let mut coarse_points = coarse_points.map(Vec::into_iter);
+    let mut fine_points = fine_points.map(Vec::into_iter);
     for c in chunks {
-        out.d_origin.extend(c.d_origin);
-        out.d_direction.extend(c.d_direction);
+        let ChunkGrad {
+            coarse,
+            fine,
+            mut d_origin,
+            mut d_direction,
+        } = c;
+        // The fine field's points, then the coarse's: the order in which `chunk_grads` adds
+        // them when it forms them.
+        if let (Some(f), Some(d)) = (&fine, fine_points.as_mut().and_then(Iterator::next)) {
+            add_point_grads(&f.ts, &d, &mut d_origin, &mut d_direction);
+        }
+        if let Some(d) = coarse_points.as_mut().and_then(Iterator::next) {
+            add_point_grads(&coarse.ts, &d, &mut d_origin, &mut d_direction);
+        }
+        out.d_origin.extend(d_origin);
+        out.d_direction.extend(d_direction);
     }
     out
 }
@@ -591,7 +653,7 @@ pub fn render_ray_backward(
     grads: &[RayGrad],
 ) -> (Vec<Vec3>, Vec<Vec3>) {
     let (mut d_origin, mut d_direction) = (Vec::new(), Vec::new());
-    for c in chunk_grads(fields, rays, renders, grads, false) {
+    for c in chunk_grads(fields, rays, renders, grads, Wanted::Points) {
         d_origin.extend(c.d_origin);
         d_direction.extend(c.d_direction);
     }
@@ -956,6 +1018,10 @@ mod tests {
             let (d_o, d_d) = render_ray_backward(f, &rs, &r, &grads);
             assert_eq!(d_o, full.d_origin, "shared {shared}");
             assert_eq!(d_d, full.d_direction, "shared {shared}");
+            // The hash grid's point gradients formed with its table gradient (one lookup of
+            // the corners) equal those that each chunk's backward pass forms, bit for bit.
+            let each = render_backward_as(f, &rs, &r, &grads, Wanted::All);
+            assert_eq!(full, each, "shared {shared}");
         }
     }
 }

@@ -37,6 +37,10 @@ pub struct LossConfig {
     pub decay_rate: f32,
     /// Steps per `decay_rate` factor (0: no decay).
     pub decay_steps: u64,
+    /// The fields' Adam second-moment decay (0.999; instant-ngp: 0.99).
+    pub beta2: f32,
+    /// The fields' Adam denominator guard (1e-8; instant-ngp: 1e-15).
+    pub eps: f32,
     /// Cut the gradient into the poses (an ablation: poses then never move; nor does the
     /// epipolar polish move them).
     pub freeze_poses: bool,
@@ -50,6 +54,8 @@ impl Default for LossConfig {
             lr: None,
             decay_rate: 0.1,
             decay_steps: 250_000,
+            beta2: 0.999,
+            eps: 1e-8,
             freeze_poses: false,
         }
     }
@@ -65,6 +71,8 @@ impl LossConfig {
             }),
             decay_rate: self.decay_rate,
             decay_steps: self.decay_steps,
+            beta2: self.beta2,
+            eps: self.eps,
             ..AdamConfig::default()
         }
     }
@@ -89,6 +97,18 @@ impl LossConfig {
                     format!("{v} must be a finite number >= 0"),
                 ));
             }
+        }
+        if !(self.beta2 >= 0.0 && self.beta2 < 1.0) {
+            return Err((
+                "loss.beta2".into(),
+                format!("{} must be in [0, 1)", self.beta2),
+            ));
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err((
+                "loss.eps".into(),
+                format!("{} must be a finite number > 0", self.eps),
+            ));
         }
         if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
             return Err(("loss.decay_rate".into(), "must be in (0, 1]".into()));

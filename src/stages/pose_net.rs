@@ -56,6 +56,9 @@ pub struct PoseNetConfig {
     /// `kind = "cnn"` the pose net is then fitted to the polished poses
     /// (`epipolar_fit_passes`).
     pub epipolar_every: u64,
+    /// The last step at which the epipolar polish may run (0: no limit); later steps leave
+    /// the poses to the photometric and 3D losses alone.
+    pub epipolar_until: u64,
     /// Levenberg-Marquardt steps of each epipolar polish.
     pub epipolar_steps: usize,
     /// Steps after each epipolar polish in which the poses stay where it put them, while the
@@ -84,6 +87,7 @@ impl Default for PoseNetConfig {
             start: PoseStart::Random,
             known_poses: false,
             epipolar_every: 0,
+            epipolar_until: 0,
             epipolar_steps: 30,
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
@@ -117,7 +121,10 @@ pub enum PoseModel {
 impl PoseNetConfig {
     /// Whether the epipolar polish runs before `step`.
     pub fn polishes_at(&self, step: u64) -> bool {
-        self.epipolar_every > 0 && step > 0 && step.is_multiple_of(self.epipolar_every)
+        self.epipolar_every > 0
+            && step > 0
+            && step.is_multiple_of(self.epipolar_every)
+            && (self.epipolar_until == 0 || step <= self.epipolar_until)
     }
 
     /// Whether `step` leaves the poses where the last epipolar polish put them.
@@ -125,6 +132,7 @@ impl PoseNetConfig {
         self.epipolar_every > 0
             && step >= self.epipolar_every
             && step % self.epipolar_every < self.epipolar_hold
+            && self.polishes_at(step - step % self.epipolar_every)
     }
 
     /// The pose net's Adam settings.
@@ -402,4 +410,30 @@ pub fn add_to(schedule: &mut Schedule) {
             .in_set(Stage::PoseNet)
             .run_if(stage_enabled(Stage::PoseNet)),
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_polish_schedule_stops_at_epipolar_until_and_holds_only_after_a_polish() {
+        let cfg = PoseNetConfig {
+            epipolar_every: 100,
+            epipolar_hold: 10,
+            epipolar_until: 200,
+            ..PoseNetConfig::default()
+        };
+        let polished: Vec<u64> = (0..500).filter(|&s| cfg.polishes_at(s)).collect();
+        assert_eq!(polished, [100, 200]);
+        let held: Vec<u64> = (0..500).filter(|&s| cfg.holds_poses_at(s)).collect();
+        let want: Vec<u64> = (100..110).chain(200..210).collect();
+        assert_eq!(held, want);
+        let open = PoseNetConfig {
+            epipolar_until: 0,
+            ..cfg
+        };
+        assert_eq!((0..500).filter(|&s| open.polishes_at(s)).count(), 4);
+        assert!(open.holds_poses_at(405) && !open.holds_poses_at(410));
+    }
 }

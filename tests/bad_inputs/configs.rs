@@ -170,6 +170,11 @@ fn bad_configs_fail_cleanly() {
             args(p("c12", good_scene, "\n[loss]\ndecay_rate = 0.0"), &[]),
         ),
         c(
+            "Adam beta2 of 1",
+            "loss.beta2".into(),
+            args(good.display().to_string(), &["--set", "loss.beta2=1.0"]),
+        ),
+        c(
             "unknown --set key",
             "ingest.nope".into(),
             args(good.display().to_string(), &["--set", "ingest.nope=1"]),

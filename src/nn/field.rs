@@ -174,11 +174,13 @@ impl Field {
     }
 
     fn to_box(&self, p: Vec3) -> Vec3 {
-        let (lo, hi) = (
-            Vec3::from(self.config.box_min),
-            Vec3::from(self.config.box_max),
-        );
-        (p - lo) / (hi - lo)
+        (p - Vec3::from(self.config.box_min)) / self.box_size()
+    }
+
+    /// The box's size, by which a gradient in the box's unit coordinates is divided to give
+    /// one in `x`.
+    fn box_size(&self) -> Vec3 {
+        Vec3::from(self.config.box_max) - Vec3::from(self.config.box_min)
     }
 
     fn encode(&self, points: &[Vec3]) -> Vec<f32> {
@@ -345,7 +347,7 @@ impl Field {
             Some(_) if wanted == Wanted::Deferred => Vec::new(),
             Some(grid) => {
                 let unit: Vec<Vec3> = points.iter().map(|p| self.to_box(*p)).collect();
-                let scale = Vec3::from(self.config.box_max) - Vec3::from(self.config.box_min);
+                let scale = self.box_size();
                 grid.backward_points(&unit, &d_enc)
                     .into_iter()
                     .map(|g| g / scale)
@@ -420,7 +422,7 @@ impl Field {
                 .map(|(u, (_, g))| (u.as_slice(), g.d_enc.as_slice()))
                 .collect();
             if with_points {
-                let scale = Vec3::from(self.config.box_max) - Vec3::from(self.config.box_min);
+                let scale = self.box_size();
                 let mut d = grid.backward(&pairs, &mut table);
                 d.iter_mut().flatten().for_each(|g| *g /= scale);
                 points = Some(d);

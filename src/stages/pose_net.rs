@@ -130,7 +130,6 @@ impl PoseNetConfig {
     /// Whether `step` leaves the poses where the last epipolar polish put them.
     pub fn holds_poses_at(&self, step: u64) -> bool {
         self.epipolar_every > 0
-            && step >= self.epipolar_every
             && step % self.epipolar_every < self.epipolar_hold
             && self.polishes_at(step - step % self.epipolar_every)
     }

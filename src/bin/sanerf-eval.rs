@@ -12,7 +12,7 @@ use sanerf::formats::export::parse_tum;
 use sanerf::formats::{SceneFormat, read_scene};
 use sanerf::geom::affine_f64;
 use sanerf::geom::code_ate::ate_sanerf_code;
-use sanerf::geom::sim3::{path_extent, pose_errors};
+use sanerf::geom::sim3::{anchored_rotation_error, path_extent, pose_errors};
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
@@ -23,10 +23,12 @@ use sanerf::train::register::poses_with_registration;
 
 /// Evaluates a run against reference poses.
 ///
-/// Pose errors follow DESIGN.md §4: the estimated camera centres are aligned to the
-/// reference by a Umeyama Sim(3) over every matched camera; ATE is the RMSE (and mean) of
-/// the aligned centres' distances, rotation errors are angles after the alignment's
-/// rotation, RPE compares consecutive cameras' relative motions. "ATE code" is the paper
+/// Pose errors follow DESIGN.md §4: the estimated camera centres of the training views are
+/// aligned to the reference by a Umeyama Sim(3); ATE is the RMSE (and mean) of their aligned
+/// centres' distances, rotation errors are angles after the alignment's rotation, RPE
+/// compares consecutive training cameras' relative motions. The test views, whose poses come
+/// from the pose net or a registration, are measured under the same alignment ("test pos",
+/// "test rot") and do not move it. "ATE code" is the paper
 /// code's own procedure (a scale and an offset fitted per camera), for comparison with the
 /// paper only. Test views are rendered
 /// at their pose-net poses and compared with their images (PSNR, SSIM); with --refine,
@@ -81,6 +83,9 @@ struct Row {
     ate_mean: Option<f64>,
     rot_err_mean_deg: Option<f64>,
     rot_err_median_deg: Option<f64>,
+    /// The training cameras' rotation error with no alignment, both sides in the run's
+    /// reference camera's frame (`geom::sim3::anchored_rotation_error`).
+    rot_err_anchored_deg: Option<f64>,
     test_pos_err_mean: Option<f64>,
     test_rot_err_mean_deg: Option<f64>,
     rpe_t_rmse: Option<f64>,
@@ -192,10 +197,11 @@ fn pose_row(
     let mut row = Row {
         poses: label.to_owned(),
         ate_sanerf_code: ate_sanerf_code(&refs.poses, &estimate, anchor, refs.near),
+        rot_err_anchored_deg: anchored_rotation_error(&refs.poses, &estimate, anchor, is_test),
         ..Row::default()
     };
     let mut per = Vec::new();
-    let Some(pe) = pose_errors(&refs.poses, &estimate) else {
+    let Some(pe) = pose_errors(&refs.poses, &estimate, is_test) else {
         return (row, per);
     };
     let te = &pe.trajectory;
@@ -207,7 +213,7 @@ fn pose_row(
     row.rot_err_median_deg = rots.get(rots.len() / 2).copied();
     let (mut tp, mut tr, mut n) = (0.0, 0.0, 0);
     for (i, k) in pe.cameras.iter().enumerate() {
-        let (pos, rot) = (pe.position_error[i], te.rotation_error_deg[i]);
+        let (pos, rot) = (pe.position_error[i], pe.rotation_error_deg[i]);
         per.push((*k, pos, rot));
         if is_test[*k] {
             tp += pos;
@@ -351,13 +357,14 @@ fn table(r: &Report) -> String {
         f(r.path_extent, 4)
     );
     out.push_str(&format!(
-        "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+        "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
         "poses",
         "ATE rmse",
         "ATE mean",
         "ATE code",
         "rot mean",
         "rot med",
+        "rot ref",
         "test pos",
         "test rot",
         "RPE t",
@@ -367,13 +374,14 @@ fn table(r: &Report) -> String {
     ));
     for row in &r.rows {
         out.push_str(&format!(
-            "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
+            "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}\n",
             row.poses,
             f(row.ate_rmse, 4),
             f(row.ate_mean, 4),
             f(row.ate_sanerf_code, 4),
             f(row.rot_err_mean_deg, 2),
             f(row.rot_err_median_deg, 2),
+            f(row.rot_err_anchored_deg, 2),
             f(row.test_pos_err_mean, 4),
             f(row.test_rot_err_mean_deg, 2),
             f(row.rpe_t_rmse, 4),
@@ -383,6 +391,8 @@ fn table(r: &Report) -> String {
         ));
     }
     out.push_str("\nrotation errors in degrees; ATE, positions and RPE t in the reference's units; PSNR in dB over the test views\n");
+    out.push_str("ATE, rot mean and med, RPE: the training cameras, after the Sim(3) fitted to their centres; test pos and rot: the test views under it\n");
+    out.push_str("rot ref: the training cameras with no alignment, both sides in the run's reference camera's frame\n");
     out.push_str(&format!(
         "ATE code: the paper code's procedure (a scale and offset fitted per camera, mean absolute residual), in {}\n",
         if r.reference_near.is_some() {

@@ -157,27 +157,36 @@ pub fn path_extent(centres: &[DVec3]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Every pose error of a set of cameras against reference poses, over the cameras that have
-/// both (the evaluation protocol's table, DESIGN.md §4).
+/// Every pose error of a set of cameras against reference poses (the evaluation protocol's
+/// table, DESIGN.md §4). The Sim(3) is fitted to the training cameras that have both poses,
+/// and the trajectory figures (ATE, rotation, RPE) are theirs, as BARF's protocol and evo's
+/// ATE of the optimised trajectory: the held-out views' poses come from another procedure
+/// (a pose-net forward pass, or a registration against the field), which must not move the
+/// alignment of the others. Every matched camera, test views included, is then measured
+/// under that alignment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoseErrors {
     /// The cameras that have both poses, in index order.
     pub cameras: Vec<usize>,
-    /// ATE, alignment and rotation errors over [`Self::cameras`].
+    /// ATE, alignment and rotation errors over the training cameras of [`Self::cameras`].
     pub trajectory: TrajectoryError,
     /// Per camera of [`Self::cameras`], the aligned centre's distance to the reference's.
     pub position_error: Vec<f64>,
+    /// Per camera of [`Self::cameras`], the rotation error after the alignment, degrees.
+    pub rotation_error_deg: Vec<f64>,
     /// Per camera of [`Self::cameras`], the aligned estimate.
     pub aligned: Vec<DAffine3>,
-    /// RPE over consecutive cameras of [`Self::cameras`].
+    /// RPE over consecutive training cameras of [`Self::cameras`].
     pub relative: Option<RelativeError>,
 }
 
 /// The [`PoseErrors`] of `estimate` against `reference` (camera by camera; `None` where a
-/// camera has no pose); `None` when they cannot be aligned.
+/// camera has no pose), with `is_test[k]` for the held-out views (missing entries: training
+/// cameras); `None` when the training cameras cannot be aligned (fewer than 3).
 pub fn pose_errors(
     reference: &[Option<DAffine3>],
     estimate: &[Option<DAffine3>],
+    is_test: &[bool],
 ) -> Option<PoseErrors> {
     let (mut cameras, mut r, mut e) = (Vec::new(), Vec::new(), Vec::new());
     for (k, (rp, ep)) in reference.iter().zip(estimate).enumerate() {
@@ -187,7 +196,17 @@ pub fn pose_errors(
             e.push(*ep);
         }
     }
-    let trajectory = trajectory_error(&r, &e)?;
+    let train = |k: &usize| !is_test.get(*k).copied().unwrap_or(false);
+    let pick = |poses: &[DAffine3]| -> Vec<DAffine3> {
+        cameras
+            .iter()
+            .zip(poses)
+            .filter(|(k, _)| train(k))
+            .map(|(_, p)| *p)
+            .collect()
+    };
+    let (r_train, e_train) = (pick(&r), pick(&e));
+    let trajectory = trajectory_error(&r_train, &e_train)?;
     let a = &trajectory.alignment;
     let aligned: Vec<DAffine3> = e
         .iter()
@@ -203,13 +222,46 @@ pub fn pose_errors(
         .zip(&r)
         .map(|(p, rp)| p.translation.distance(rp.translation))
         .collect();
+    let rotation_error_deg = aligned
+        .iter()
+        .zip(&r)
+        .map(|(p, rp)| rotation_angle_deg(&(rp.matrix3.transpose() * p.matrix3)))
+        .collect();
     Some(PoseErrors {
         cameras,
-        relative: relative_pose_error(&r, &e),
+        relative: relative_pose_error(&r_train, &e_train),
         trajectory,
         position_error,
+        rotation_error_deg,
         aligned,
     })
+}
+
+/// The mean rotation error of the training cameras other than `anchor`, with no alignment:
+/// the reference poses are re-expressed in `anchor`'s camera frame, which is the estimate's
+/// world frame (the method's reference camera). Where the camera path is near-planar, the
+/// rotation of [`pose_errors`]' alignment, fitted to the centres alone, is poorly determined
+/// and tilts every aligned camera by the same angle; this measure has no such term. `None`
+/// without the anchor's reference pose or another training camera.
+pub fn anchored_rotation_error(
+    reference: &[Option<DAffine3>],
+    estimate: &[Option<DAffine3>],
+    anchor: usize,
+    is_test: &[bool],
+) -> Option<f64> {
+    let r0 = (*reference.get(anchor)?)?;
+    let errors: Vec<f64> = reference
+        .iter()
+        .zip(estimate)
+        .enumerate()
+        .filter(|(k, _)| *k != anchor && !is_test.get(*k).copied().unwrap_or(false))
+        .filter_map(|(_, (r, e))| {
+            let (r, e) = ((*r)?, (*e)?);
+            let rel = r0.matrix3.transpose() * r.matrix3;
+            Some(rotation_angle_deg(&(rel.transpose() * e.matrix3)))
+        })
+        .collect();
+    (!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64)
 }
 
 #[cfg(test)]
@@ -218,7 +270,7 @@ mod tests {
     use glam::DQuat;
 
     /// A similar copy of the reference, with a camera missing on each side: only the cameras
-    /// with both poses count, and every error is zero.
+    /// with both poses count, and every training camera's error is zero.
     #[test]
     fn pose_errors_match_cameras_and_vanish_for_a_similar_copy() {
         let sim = Sim3 {
@@ -252,23 +304,63 @@ mod tests {
         let mut reference = reference;
         reference[1] = None;
         estimate[4] = None;
-        let pe = pose_errors(&reference, &estimate).unwrap_or_else(|| panic!("no alignment"));
+        // Camera 3 is a test view, badly placed: the alignment of the others ignores it, and
+        // it is measured under theirs (5 units in the estimate's frame, 1.5 in the reference's).
+        let off = estimate[3].unwrap_or_else(|| panic!("posed"));
+        estimate[3] = Some(DAffine3::from_mat3_translation(
+            off.matrix3,
+            off.translation + DVec3::new(5.0, 0.0, 0.0),
+        ));
+        let is_test = [false, false, false, true];
+        let pe =
+            pose_errors(&reference, &estimate, &is_test).unwrap_or_else(|| panic!("no alignment"));
         assert_eq!(pe.cameras, vec![0, 2, 3, 5]);
         assert!(pe.trajectory.ate_rmse < 1e-9, "{pe:?}");
-        assert!(pe.position_error.iter().all(|e| *e < 1e-9), "{pe:?}");
-        assert!(
-            pe.trajectory.rotation_error_deg.iter().all(|e| *e < 1e-5),
-            "{pe:?}"
-        );
+        assert_eq!(pe.trajectory.rotation_error_deg.len(), 3);
+        let pos = &pe.position_error;
+        assert!((pos[2] - 1.5).abs() < 1e-9, "{pe:?}");
+        assert!([pos[0], pos[1], pos[3]].iter().all(|e| *e < 1e-9), "{pe:?}");
+        assert!(pe.rotation_error_deg.iter().all(|e| *e < 1e-5), "{pe:?}");
         let rpe = pe.relative.unwrap_or_else(|| panic!("no RPE"));
         assert!(
             rpe.translation_rmse < 1e-9 && rpe.rotation_mean_deg < 1e-5,
             "{rpe:?}"
         );
-        for (a, k) in pe.aligned.iter().zip(&pe.cameras) {
+        for (a, k) in pe.aligned.iter().zip(&pe.cameras).filter(|(_, k)| **k != 3) {
             let r = reference[*k].unwrap_or_else(|| panic!("matched"));
             assert!((a.translation - r.translation).length() < 1e-9);
         }
+    }
+
+    /// Estimates that equal the reference re-expressed in camera 1's frame, except camera 2
+    /// turned by 2 degrees and test view 3 by 30: the mean over cameras 0 and 2 is 1 degree.
+    #[test]
+    fn anchored_rotation_error_needs_no_alignment_and_skips_test_views() {
+        let pose = |yaw: f64, x: f64| {
+            Some(DAffine3::from_rotation_translation(
+                DQuat::from_rotation_y(yaw.to_radians()),
+                DVec3::new(x, 0.5, 0.0),
+            ))
+        };
+        let reference = [
+            pose(10.0, 0.0),
+            pose(20.0, 1.0),
+            pose(30.0, 2.0),
+            pose(40.0, 3.0),
+        ];
+        let r1 = reference[1].unwrap_or_else(|| panic!("posed"));
+        let mut estimate: Vec<Option<DAffine3>> = reference
+            .iter()
+            .map(|r| r.map(|r| r1.inverse() * r))
+            .collect();
+        let turn = |p: Option<DAffine3>, deg: f64| {
+            p.map(|p| DAffine3::from_quat(DQuat::from_rotation_x(deg.to_radians())) * p)
+        };
+        estimate[2] = turn(estimate[2], 2.0);
+        estimate[3] = turn(estimate[3], 30.0);
+        let is_test = [false, false, false, true];
+        let e = anchored_rotation_error(&reference, &estimate, 1, &is_test);
+        assert!(e.is_some_and(|e| (e - 1.0).abs() < 1e-9), "{e:?}");
     }
 
     #[test]

@@ -66,7 +66,8 @@ pub struct Metrics {
     pub test_psnr: Option<f64>,
     /// Test-view SSIM (mean).
     pub test_ssim: Option<f64>,
-    /// Sim(3)-aligned ATE (RMSE of camera centres) over every camera with a pose.
+    /// Sim(3)-aligned ATE (RMSE of camera centres) over the training cameras, to which the
+    /// alignment is fitted.
     pub ate: Option<f64>,
     /// Mean rotation error after alignment, degrees.
     pub rot_err_deg: Option<f64>,
@@ -224,7 +225,7 @@ pub fn evaluate(
         let estimate: Vec<Option<DAffine3>> =
             poses.iter().map(|p| p.as_ref().map(affine_f64)).collect();
         m.ate_sanerf_code = ate_sanerf_code(&refs.poses, &estimate, s.reference, refs.near);
-        if let Some(pe) = pose_errors(&refs.poses, &estimate) {
+        if let Some(pe) = pose_errors(&refs.poses, &estimate, &s.is_test) {
             let te = &pe.trajectory;
             m.ate = Some(te.ate_rmse);
             m.rot_err_deg = Some(
@@ -250,7 +251,7 @@ pub fn evaluate(
             };
             for (i, k) in pe.cameras.iter().enumerate() {
                 errors.position_error[*k] = pe.position_error[i];
-                errors.rotation_error_deg[*k] = te.rotation_error_deg[i];
+                errors.rotation_error_deg[*k] = pe.rotation_error_deg[i];
             }
             aligned = Some((pe.aligned, errors));
         }

@@ -17,6 +17,7 @@ pub mod path;
 pub mod pose;
 pub mod rays;
 pub mod sim3;
+pub mod triangulate;
 
 use glam::{DAffine3, DMat3, DVec3};
 use serde::{Deserialize, Serialize};

@@ -71,6 +71,12 @@ pub struct PoseNetConfig {
     /// `lr` to a tenth of it over the fit: a pose-net forward and backward pass each, about
     /// 0.13 s on one core at 504x378).
     pub epipolar_fit_passes: usize,
+    /// Where set (0: never), each epipolar polish then scales the world about the reference
+    /// camera so that the nearest 1 % of the training correspondences, triangulated at the
+    /// polished poses, lie at this many times `ray_batch.near` (LLFF's loader: 1 / 0.75 =
+    /// 1.33). Nothing else fixes the scale, and training lets it grow until the nearest
+    /// surfaces cross the near plane, in front of which no ray samples them.
+    pub rescale_near: f64,
 }
 
 impl Default for PoseNetConfig {
@@ -92,6 +98,7 @@ impl Default for PoseNetConfig {
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
             epipolar_fit_passes: 30,
+            rescale_near: 0.0,
         }
     }
 }
@@ -174,6 +181,12 @@ impl PoseNetConfig {
             return Err((
                 "pose_net.epipolar_huber_px".into(),
                 "must be a finite number > 0".into(),
+            ));
+        }
+        if !(self.rescale_near.is_finite() && self.rescale_near >= 0.0) {
+            return Err((
+                "pose_net.rescale_near".into(),
+                "must be a finite number >= 0 (0: no rescaling)".into(),
             ));
         }
         if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
@@ -267,11 +280,18 @@ fn epipolar_polish_system(
     mut trainer: ResMut<Trainer>,
     step: Res<Step>,
     loss: Res<super::loss::LossConfig>,
+    rays: Res<super::ray_batch::RayBatchConfig>,
 ) {
     let s = &setup.setup;
     if !cfg.polishes_at(step.0) || loss.freeze_poses || cfg.known_poses {
         return;
     }
+    let near_depth = (cfg.rescale_near > 0.0).then(|| cfg.rescale_near * f64::from(rays.near));
+    let rescaled = |scale: Option<f64>| match (near_depth, scale) {
+        (None, _) => String::new(),
+        (Some(_), Some(k)) => format!("; the world scaled by {k:.3}"),
+        (Some(_), None) => "; no correspondence triangulated, the scale kept".into(),
+    };
     let matches = bearing_matches(s);
     let state = &mut trainer.0;
     let Some(fp) = &mut state.frame_poses else {
@@ -288,6 +308,7 @@ fn epipolar_polish_system(
             &poses,
             &matches,
             settings,
+            near_depth,
         ) else {
             log::warn!(
                 "step {}: no epipolar polish: a training camera has no pose yet",
@@ -305,7 +326,7 @@ fn epipolar_polish_system(
         }
         log::info!(
             "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps; pose net \
-             fitted in {} passes, output RMS {:.5} -> {:.5}",
+             fitted in {} passes, output RMS {:.5} -> {:.5}{}",
             step.0,
             matches.len(),
             r.solve.rms_px_before,
@@ -313,20 +334,23 @@ fn epipolar_polish_system(
             r.solve.steps,
             cfg.epipolar_fit_passes,
             r.fit_rms.0,
-            r.fit_rms.1
+            r.fit_rms.1,
+            rescaled(r.scale)
         );
         return;
     };
-    let r = polish(fp, s, &matches, cfg.epipolar_huber_px, cfg.epipolar_steps);
+    let settings = (cfg.epipolar_huber_px, cfg.epipolar_steps);
+    let r = polish(fp, s, &matches, settings, near_depth);
     // The momentum pointed where training was taking the poses before they moved.
     fp.adam.m.fill(0.0);
     log::info!(
-        "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps",
+        "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps{}",
         step.0,
         matches.len(),
-        r.rms_px_before,
-        r.rms_px_after,
-        r.steps
+        r.solve.rms_px_before,
+        r.solve.rms_px_after,
+        r.solve.steps,
+        rescaled(r.scale)
     );
 }
 

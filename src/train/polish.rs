@@ -15,6 +15,7 @@ use crate::geom::affine_f64;
 use crate::geom::epipolar_solve::{BearingMatch, SolveReport, solve};
 use crate::geom::pose::Pose6;
 use crate::geom::rays::camera_direction;
+use crate::geom::triangulate::depth_quantile;
 use crate::nn::adam::AdamConfig;
 use crate::nn::pose_net::{OUTPUTS, PoseNet};
 
@@ -27,6 +28,14 @@ const MIN_VIEW_MATCHES: usize = 8;
 /// first polish of a CNN run, 10 passes over 120 triplets at 5e-4) the output RMS after the fit
 /// was 0.0374, from 0.0482 before it; falling to 1/10 it was 0.0068, to 1/100 0.0081.
 const FIT_LR_DECAY: f32 = 0.1;
+
+/// The quantile of the training correspondences' triangulated depths that [`rescale_to_near`]
+/// places: LLFF's loader takes the 0.1 % of COLMAP's cleaned points; SIFT matches have more
+/// outliers.
+const NEAR_QUANTILE: f64 = 0.01;
+
+/// The least angle between a match's rays for its point to count in [`rescale_to_near`].
+const MIN_PARALLAX_DEG: f64 = 1.0;
 
 /// The camera-frame bearing of correspondence `c` in triplet `t`'s frame `k`.
 fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3 {
@@ -107,25 +116,57 @@ fn solve_frames(
     solve(world, &mask, matches, focal, huber_px, steps)
 }
 
+/// Scales the world about the world camera's centre (every camera centre times `k`) so that
+/// the [`NEAR_QUANTILE`] of the depths of `matches`, triangulated, lies at `near_depth`; the
+/// factor `k`, or `None` (nothing changed) where no match triangulates.
+///
+/// The epipolar residual does not see the scale, and neither does the photometric loss while
+/// every surface lies behind the NDC near plane; the field's resolution is finer where the
+/// surfaces spread over more of NDC's depth, and so training lets the baselines grow until the
+/// nearest surfaces reach the near plane, where the rays no longer sample them: on fern
+/// (504x378, 14000 steps) 18 % of COLMAP's points lay in front of it at the run's scale.
+pub fn rescale_to_near(
+    world: &mut [DAffine3],
+    matches: &[BearingMatch],
+    near_depth: f64,
+) -> Option<f64> {
+    let depth = depth_quantile(world, matches, NEAR_QUANTILE, MIN_PARALLAX_DEG)?;
+    let k = near_depth / depth;
+    for pose in world.iter_mut() {
+        pose.translation *= k;
+    }
+    Some(k)
+}
+
+/// What [`polish`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolishReport {
+    /// The epipolar solve's report.
+    pub solve: SolveReport,
+    /// The factor of [`rescale_to_near`], where it ran.
+    pub scale: Option<f64>,
+}
+
 /// Moves `poses` to the epipolar minimum (Huber threshold `huber_px`, at most `steps`
 /// Levenberg-Marquardt steps), the reference camera fixed; residuals are in pixels of the
-/// reference camera's focal length.
+/// reference camera's focal length. With `near_depth`, then [`rescale_to_near`].
 pub fn polish(
     poses: &mut FramePoses,
     setup: &Setup,
     matches: &[BearingMatch],
-    huber_px: f64,
-    steps: usize,
-) -> SolveReport {
+    (huber_px, steps): (f64, usize),
+    near_depth: Option<f64>,
+) -> PolishReport {
     let frames = poses.params.len() / 6;
     let mut world: Vec<_> = (0..frames)
         .map(|k| affine_f64(&poses.pose(k).affine()))
         .collect();
-    let report = solve_frames(&mut world, setup, |_| true, matches, (huber_px, steps));
+    let solve = solve_frames(&mut world, setup, |_| true, matches, (huber_px, steps));
+    let scale = near_depth.and_then(|d| rescale_to_near(&mut world, matches, d));
     let placed: Vec<_> = world.into_iter().map(Some).collect();
     // Every frame has a pose, so this cannot fail.
     let _ = poses.start_at(&placed, setup.reference);
-    report
+    PolishReport { solve, scale }
 }
 
 /// What [`polish_net`] did.
@@ -136,6 +177,8 @@ pub struct NetPolishReport {
     /// RMS difference of the pose net's twelve outputs (translations and Euler radians) from
     /// the polished relative poses over every training triplet: before the fit and after it.
     pub fit_rms: (f32, f32),
+    /// The factor of [`rescale_to_near`], where it ran.
+    pub scale: Option<f64>,
 }
 
 /// The epipolar polish of the pose net's poses (`pose_net.kind = "cnn"`). Every training
@@ -144,7 +187,8 @@ pub struct NetPolishReport {
 /// fitted to the polished poses: `passes` passes over the training triplets, in order, each
 /// triplet one step of a fresh Adam (`adam`, its learning rate falling exponentially to
 /// [`FIT_LR_DECAY`] of `adam.lr` over the fit) on half the squared difference of the net's
-/// outputs from the triplet's polished relative poses. Returns the polished poses (`None`
+/// outputs from the triplet's polished relative poses (rescaled first with `near_depth`, as
+/// [`polish`] does). Returns the polished poses (`None`
 /// where `poses` has none, and for test views), the anchors of the steps that follow; `None`
 /// alone, with nothing changed, when a training camera has no pose yet.
 pub fn polish_net(
@@ -154,6 +198,7 @@ pub fn polish_net(
     poses: &[Option<Affine3A>],
     matches: &[BearingMatch],
     (huber_px, steps, passes): (f64, usize, usize),
+    near_depth: Option<f64>,
 ) -> Option<(Vec<Option<Affine3A>>, NetPolishReport)> {
     let train = |k: usize| !setup.is_test[k];
     let mut world = Vec::with_capacity(poses.len());
@@ -165,6 +210,7 @@ pub fn polish_net(
         }
     }
     let solve_report = solve_frames(&mut world, setup, train, matches, (huber_px, steps));
+    let scale = near_depth.and_then(|d| rescale_to_near(&mut world, matches, d));
     let targets: Vec<Affine3A> = world.iter().map(DAffine3::as_affine3a).collect();
     let placed = (0..targets.len())
         .map(|k| train(k).then_some(targets[k]))
@@ -173,6 +219,7 @@ pub fn polish_net(
     let report = NetPolishReport {
         solve: solve_report,
         fit_rms,
+        scale,
     };
     Some((placed, report))
 }
@@ -240,4 +287,39 @@ fn fit_net(
 fn outputs(rel: &[Pose6; 2]) -> [f32; OUTPUTS] {
     let (a, b) = (rel[0].to_array(), rel[1].to_array());
     std::array::from_fn(|i| if i < 6 { a[i] } else { b[i - 6] })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two cameras see 101 points at depths 2 to 4 in the world camera's frame, the nearest
+    /// 1 % of them (the second) at 2.02; scaled by 0.6, the world comes back to where that
+    /// point is at the depth asked, 3.03: every centre times 1.5 / 0.6.
+    #[test]
+    fn rescale_to_near_places_the_nearest_points_at_the_depth_asked() {
+        let truth = [
+            DAffine3::IDENTITY,
+            DAffine3::from_translation(DVec3::new(0.5, 0.1, 0.0)),
+        ];
+        let points: Vec<DVec3> = (0..=100)
+            .map(|i| {
+                let f = f64::from(i);
+                DVec3::new(0.02 * f - 1.0, 0.1 * (0.3 * f).cos(), 2.0 + 0.02 * f)
+            })
+            .collect();
+        let matches: Vec<BearingMatch> = points
+            .iter()
+            .map(|p| BearingMatch {
+                cameras: [0, 1],
+                bearings: [0, 1].map(|k| truth[k].inverse().transform_point3(*p)),
+            })
+            .collect();
+        let mut world = truth.map(|p| DAffine3::from_translation(0.6 * p.translation));
+        let k = rescale_to_near(&mut world, &matches, 3.03).unwrap_or_else(|| panic!("points"));
+        assert!((k - 1.5 / 0.6).abs() < 1e-9, "k = {k}");
+        for (w, t) in world.iter().zip(&truth) {
+            assert!((w.translation - 1.5 * t.translation).length() < 1e-9);
+        }
+    }
 }

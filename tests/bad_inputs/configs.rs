@@ -175,6 +175,14 @@ fn bad_configs_fail_cleanly() {
             args(good.display().to_string(), &["--set", "loss.beta2=1.0"]),
         ),
         c(
+            "a negative near depth for the rescale",
+            "pose_net.rescale_near".into(),
+            args(
+                good.display().to_string(),
+                &["--set", "pose_net.rescale_near=-1.0"],
+            ),
+        ),
+        c(
             "unknown --set key",
             "ingest.nope".into(),
             args(good.display().to_string(), &["--set", "ingest.nope=1"]),

@@ -157,6 +157,12 @@ pub fn path_extent(centres: &[DVec3]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Whether camera `k` is a training camera: not marked in `is_test` (missing entries count as
+/// training cameras).
+fn is_training(is_test: &[bool], k: usize) -> bool {
+    !is_test.get(k).copied().unwrap_or(false)
+}
+
 /// Every pose error of a set of cameras against reference poses (the evaluation protocol's
 /// table, DESIGN.md §4). The Sim(3) is fitted to the training cameras that have both poses,
 /// and the trajectory figures (ATE, rotation, RPE) are theirs, as BARF's protocol and evo's
@@ -196,12 +202,11 @@ pub fn pose_errors(
             e.push(*ep);
         }
     }
-    let train = |k: &usize| !is_test.get(*k).copied().unwrap_or(false);
     let pick = |poses: &[DAffine3]| -> Vec<DAffine3> {
         cameras
             .iter()
             .zip(poses)
-            .filter(|(k, _)| train(k))
+            .filter(|(k, _)| is_training(is_test, **k))
             .map(|(_, p)| *p)
             .collect()
     };
@@ -254,7 +259,7 @@ pub fn anchored_rotation_error(
         .iter()
         .zip(estimate)
         .enumerate()
-        .filter(|(k, _)| *k != anchor && !is_test.get(*k).copied().unwrap_or(false))
+        .filter(|(k, _)| *k != anchor && is_training(is_test, *k))
         .filter_map(|(_, (r, e))| {
             let (r, e) = ((*r)?, (*e)?);
             let rel = r0.matrix3.transpose() * r.matrix3;

@@ -13,6 +13,59 @@ use crate::stages::{
     sift_triplets,
 };
 
+/// What a config value must be: the range checks that the sections' `validate` share.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bound {
+    /// A finite number.
+    Finite,
+    /// A finite number > 0.
+    Positive,
+    /// A finite number >= 0.
+    NonNegative,
+    /// In (0, 1].
+    Fraction,
+    /// In [0, 1).
+    BelowOne,
+    /// In (0, 1).
+    Open,
+}
+
+impl Bound {
+    fn holds(self, v: f64) -> bool {
+        match self {
+            Self::Finite => v.is_finite(),
+            Self::Positive => v.is_finite() && v > 0.0,
+            Self::NonNegative => v.is_finite() && v >= 0.0,
+            Self::Fraction => v > 0.0 && v <= 1.0,
+            Self::BelowOne => (0.0..1.0).contains(&v),
+            Self::Open => v > 0.0 && v < 1.0,
+        }
+    }
+
+    fn text(self) -> &'static str {
+        match self {
+            Self::Finite => "a finite number",
+            Self::Positive => "a finite number > 0",
+            Self::NonNegative => "a finite number >= 0",
+            Self::Fraction => "in (0, 1]",
+            Self::BelowOne => "in [0, 1)",
+            Self::Open => "in (0, 1)",
+        }
+    }
+}
+
+/// Checks that the value `v` of `key` lies within `bound`.
+///
+/// # Errors
+/// `(key, "must be <bound>, got <v>")` when it does not.
+pub fn check(key: &str, v: impl Into<f64>, bound: Bound) -> Result<(), (String, String)> {
+    let v = v.into();
+    if bound.holds(v) {
+        return Ok(());
+    }
+    Err((key.to_owned(), format!("must be {}, got {v}", bound.text())))
+}
+
 /// Default training-step budget.
 pub const DEFAULT_STEPS: u64 = 2000;
 
@@ -209,8 +262,9 @@ impl Pipeline {
         file.loss
             .validate()
             .map_err(|(key, why)| invalid(&key, why))?;
-        if file.run.max_minutes.is_some_and(|m| m.is_nan() || m <= 0.0) {
-            return Err(invalid("run.max_minutes", "must be > 0".into()));
+        if let Some(m) = file.run.max_minutes {
+            check("run.max_minutes", m, Bound::Positive)
+                .map_err(|(key, why)| invalid(&key, why))?;
         }
         if file.run.steps == 0 {
             return Err(invalid("run.steps", "must be at least 1".into()));
@@ -345,6 +399,38 @@ mod tests {
     fn load(text: &str, overrides: &[&str]) -> Result<Pipeline, ConfigError> {
         let overrides: Vec<String> = overrides.iter().map(|s| (*s).to_owned()).collect();
         Pipeline::from_toml(text, Path::new("p.toml"), &overrides)
+    }
+
+    #[test]
+    fn a_bound_names_the_key_the_range_and_the_value() {
+        assert_eq!(check("loss.eps", 1e-15, Bound::Positive), Ok(()));
+        let (key, why) = check("loss.eps", -2.5, Bound::Positive).unwrap_err();
+        assert_eq!(key, "loss.eps");
+        assert_eq!(why, "must be a finite number > 0, got -2.5");
+        for bound in [
+            Bound::Finite,
+            Bound::Positive,
+            Bound::NonNegative,
+            Bound::Fraction,
+            Bound::BelowOne,
+            Bound::Open,
+        ] {
+            assert!(check("k", f64::NAN, bound).is_err(), "{bound:?} takes NaN");
+            assert!(
+                check("k", f64::INFINITY, bound).is_err(),
+                "{bound:?} takes inf"
+            );
+            assert!(check("k", 0.5, bound).is_ok(), "{bound:?} refuses 0.5");
+        }
+        // The ends of each interval.
+        assert!(check("k", 0.0, Bound::NonNegative).is_ok());
+        assert!(check("k", 0.0, Bound::Positive).is_err());
+        assert!(check("k", 1.0, Bound::Fraction).is_ok());
+        assert!(check("k", 0.0, Bound::Fraction).is_err());
+        assert!(check("k", 0.0, Bound::BelowOne).is_ok());
+        assert!(check("k", 1.0, Bound::BelowOne).is_err());
+        assert!(check("k", 1.0, Bound::Open).is_err());
+        assert!(check("k", 0.0, Bound::Open).is_err());
     }
 
     #[test]

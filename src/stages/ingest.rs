@@ -25,6 +25,7 @@ use sha2::{Digest, Sha256};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::channels::proto::{ImageEntry, ImageManifest};
 use crate::channels::{McapLog, StageRecord, StageWriter, camera_frame, camera_topic};
+use crate::config::{Bound, check};
 use crate::formats::image_file::{AlphaMode, decode};
 use crate::formats::{FormatError, SceneFormat, read_scene};
 use crate::geom::{Pinhole, affine_from_rows, rows_from_affine};
@@ -117,24 +118,14 @@ impl IngestConfig {
                 ));
             }
         }
-        for (key, v) in [("ingest.fx", self.fx), ("ingest.fy", self.fy)] {
-            if let Some(v) = v
-                && !(v.is_finite() && v > 0.0)
-            {
-                return Err((
-                    key.into(),
-                    format!("must be a focal length > 0 in pixels, got {v}"),
-                ));
-            }
-        }
-        for (key, v) in [("ingest.cx", self.cx), ("ingest.cy", self.cy)] {
-            if let Some(v) = v
-                && !v.is_finite()
-            {
-                return Err((
-                    key.into(),
-                    format!("must be a finite number of pixels, got {v}"),
-                ));
+        for (key, v, bound) in [
+            ("ingest.fx", self.fx, Bound::Positive),
+            ("ingest.fy", self.fy, Bound::Positive),
+            ("ingest.cx", self.cx, Bound::Finite),
+            ("ingest.cy", self.cy, Bound::Finite),
+        ] {
+            if let Some(v) = v {
+                check(key, v, bound)?;
             }
         }
         if self.intrinsics == IntrinsicsSource::Config && self.fx.is_none() {

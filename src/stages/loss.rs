@@ -16,6 +16,7 @@ use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::Scalar;
+use crate::config::{Bound, check};
 use crate::nn::adam::AdamConfig;
 use crate::nn::field::FieldKind;
 use crate::render::batch::render_backward;
@@ -82,38 +83,14 @@ impl LossConfig {
     /// # Errors
     /// `(key, why)` of the first bad value.
     pub fn validate(&self) -> Result<(), (String, String)> {
-        if let Some(lr) = self.lr
-            && !(lr.is_finite() && lr > 0.0)
-        {
-            return Err((
-                "loss.lr".into(),
-                format!("{lr} must be a finite number > 0"),
-            ));
+        if let Some(lr) = self.lr {
+            check("loss.lr", lr, Bound::Positive)?;
         }
-        for (k, v) in [("alpha", self.alpha), ("beta", self.beta)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err((
-                    format!("loss.{k}"),
-                    format!("{v} must be a finite number >= 0"),
-                ));
-            }
-        }
-        if !(self.beta2 >= 0.0 && self.beta2 < 1.0) {
-            return Err((
-                "loss.beta2".into(),
-                format!("{} must be in [0, 1)", self.beta2),
-            ));
-        }
-        if !(self.eps.is_finite() && self.eps > 0.0) {
-            return Err((
-                "loss.eps".into(),
-                format!("{} must be a finite number > 0", self.eps),
-            ));
-        }
-        if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
-            return Err(("loss.decay_rate".into(), "must be in (0, 1]".into()));
-        }
-        Ok(())
+        check("loss.alpha", self.alpha, Bound::NonNegative)?;
+        check("loss.beta", self.beta, Bound::NonNegative)?;
+        check("loss.beta2", self.beta2, Bound::BelowOne)?;
+        check("loss.eps", self.eps, Bound::Positive)?;
+        check("loss.decay_rate", self.decay_rate, Bound::Fraction)
     }
 }
 

@@ -12,6 +12,7 @@ use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::camera_frame;
+use crate::config::{Bound, check};
 use crate::geom::pose::{Pose6, compose};
 use crate::nn::adam::AdamConfig;
 use crate::nn::pose_net::{Init, PoseNetCache};
@@ -156,39 +157,20 @@ impl PoseNetConfig {
     /// # Errors
     /// `(key, why)` of the first bad value.
     pub fn validate(&self) -> Result<(), (String, String)> {
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err((
-                "pose_net.lr".into(),
-                format!("{} must be a finite number > 0", self.lr),
-            ));
-        }
-        if !(self.output_scale.is_finite() && self.output_scale > 0.0) {
-            return Err((
-                "pose_net.output_scale".into(),
-                "must be a finite number > 0".into(),
-            ));
-        }
-        if !(self.spread.is_finite() && self.spread >= 0.0) {
-            return Err((
-                "pose_net.spread".into(),
-                "must be a finite number >= 0".into(),
-            ));
-        }
-        if !(self.decay_rate > 0.0 && self.decay_rate <= 1.0) {
-            return Err(("pose_net.decay_rate".into(), "must be in (0, 1]".into()));
-        }
-        if !(self.epipolar_huber_px.is_finite() && self.epipolar_huber_px > 0.0) {
-            return Err((
-                "pose_net.epipolar_huber_px".into(),
-                "must be a finite number > 0".into(),
-            ));
-        }
-        if !(self.rescale_near.is_finite() && self.rescale_near >= 0.0) {
-            return Err((
-                "pose_net.rescale_near".into(),
-                "must be a finite number >= 0 (0: no rescaling)".into(),
-            ));
-        }
+        check("pose_net.lr", self.lr, Bound::Positive)?;
+        check("pose_net.output_scale", self.output_scale, Bound::Positive)?;
+        check("pose_net.spread", self.spread, Bound::NonNegative)?;
+        check("pose_net.decay_rate", self.decay_rate, Bound::Fraction)?;
+        check(
+            "pose_net.epipolar_huber_px",
+            self.epipolar_huber_px,
+            Bound::Positive,
+        )?;
+        check(
+            "pose_net.rescale_near",
+            self.rescale_near,
+            Bound::NonNegative,
+        )?;
         if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
             return Err((
                 "pose_net.start".into(),

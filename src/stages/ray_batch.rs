@@ -11,6 +11,7 @@ use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::RayBatchStats;
+use crate::config::{Bound, check};
 use crate::train::rays::{RayBatch, View, draw_batch};
 
 /// Topic of the batch's statistics.
@@ -56,12 +57,7 @@ impl RayBatchConfig {
                 "must be at least 1".into(),
             ));
         }
-        if !(self.near.is_finite() && self.near > 0.0) {
-            return Err((
-                "ray_batch.near".into(),
-                "must be a finite number > 0".into(),
-            ));
-        }
+        check("ray_batch.near", self.near, Bound::Positive)?;
         if !(self.ndc || self.far.is_finite() && self.far > self.near) {
             return Err(("ray_batch.far".into(), "must exceed ray_batch.near".into()));
         }

@@ -29,6 +29,7 @@ use super::ingest::{Images, TrainImage};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::channels::proto;
 use crate::channels::{McapLog, StageRecord, StageWriter, camera_topic};
+use crate::config::{Bound, check};
 
 /// Length of a SIFT descriptor.
 pub const DESCRIPTOR_LEN: usize = 128;
@@ -129,32 +130,24 @@ impl SiftTripletsConfig {
                 format!("must be in 1..=10, got {}", self.octave_layers),
             );
         }
-        if !(self.ratio > 0.0 && self.ratio <= 1.0) {
-            return bad("ratio", format!("must be in (0, 1], got {}", self.ratio));
-        }
-        if !(self.max_distance_factor >= 0.0 && self.max_distance_factor.is_finite()) {
-            return bad(
+        for (k, v, bound) in [
+            ("ratio", self.ratio, Bound::Fraction),
+            (
                 "max_distance_factor",
-                format!("must be >= 0, got {}", self.max_distance_factor),
-            );
-        }
-        if !(self.ransac_px > 0.0 && self.ransac_px.is_finite()) {
-            return bad("ransac_px", format!("must be > 0, got {}", self.ransac_px));
-        }
-        if !(self.ransac_confidence > 0.0 && self.ransac_confidence < 1.0) {
-            return bad(
-                "ransac_confidence",
-                format!("must be in (0, 1), got {}", self.ransac_confidence),
-            );
-        }
-        for (k, v) in [
-            ("contrast_threshold", self.contrast_threshold),
-            ("edge_threshold", self.edge_threshold),
-            ("sigma", self.sigma),
+                self.max_distance_factor,
+                Bound::NonNegative,
+            ),
+            ("ransac_px", self.ransac_px, Bound::Positive),
+            ("ransac_confidence", self.ransac_confidence, Bound::Open),
+            (
+                "contrast_threshold",
+                self.contrast_threshold,
+                Bound::Positive,
+            ),
+            ("edge_threshold", self.edge_threshold, Bound::Positive),
+            ("sigma", self.sigma, Bound::Positive),
         ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return bad(k, format!("must be > 0, got {v}"));
-            }
+            check(&format!("sift_triplets.{k}"), v, bound)?;
         }
         Ok(())
     }

@@ -1,8 +1,5 @@
-//! A safe wrapper over `matrixmultiply::sgemm` for row-major `f32` matrices.
-#![expect(
-    unsafe_code,
-    reason = "matrixmultiply's sgemm takes raw pointers and strides"
-)]
+//! A safe wrapper over `gemm::gemm` for row-major `f32` matrices.
+#![expect(unsafe_code, reason = "gemm takes raw pointers and strides")]
 
 /// How an operand is stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,25 +47,31 @@ pub fn gemm(
         Layout::Transposed => (1, k as isize),
     };
     // SAFETY: the asserts above give `a` exactly m*k elements, `b` k*n and `out` m*n. With the
-    // strides chosen for each layout, every index sgemm forms, i*rs + j*cs for i, j inside the
+    // strides chosen for each layout, every index gemm forms, i*rs + j*cs for i, j inside the
     // operand's shape, lies in 0..len of its slice. `out` is a unique borrow, so it aliases
-    // neither input.
+    // neither input. gemm's `dst = alpha dst + beta lhs rhs` names the scales the other way
+    // round from BLAS; `read_dst` is false when `beta` is 0, so `out` may hold anything.
     unsafe {
-        matrixmultiply::sgemm(
+        gemm::gemm(
             m,
-            k,
             n,
-            alpha,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            beta,
+            k,
             out.as_mut_ptr(),
-            n as isize,
             1,
+            n as isize,
+            beta != 0.0,
+            a.as_ptr(),
+            csa,
+            rsa,
+            b.as_ptr(),
+            csb,
+            rsb,
+            beta,
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
         );
     }
 }

@@ -7,8 +7,11 @@
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
 //!
-//! GEMM comes from `matrixmultiply` (runtime AVX/FMA dispatch; DESIGN.md §3 measured
-//! it at 94-131 GFLOP/s on one core here), behind a safe, bounds-checked wrapper.
+//! GEMM comes from `gemm` 0.18 (runtime AVX/FMA dispatch), behind a safe, bounds-checked
+//! wrapper. On the hash-grid field's shapes (6144 rows of 32 or 64 into 64 or 4, one thread)
+//! it ran the forward and input-gradient products 1.25-1.46x faster than `matrixmultiply`
+//! and the weight gradients at 0.86-1.04x; on the MLP field's 256-wide shapes 0.97-1.08x
+//! (a bench binary, five rounds each, medians, 2026-12-18).
 
 pub mod adam;
 pub mod conv;

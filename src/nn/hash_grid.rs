@@ -96,6 +96,17 @@ fn for_each_prefetched<T: Copy + Default, const N: usize>(
     }
 }
 
+/// Adds `w_k * (ga, gb)` to the two features of corner `k` in one level's table gradient `g`,
+/// whose entry `i` is at table offset `base + i`, for the 8 corners at offsets `idx`.
+#[inline(always)]
+fn scatter(g: &mut [f32], base: usize, idx: [usize; 8], w: [f32; 8], (ga, gb): (f32, f32)) {
+    for k in 0..8 {
+        let i = idx[k] - base;
+        g[i] += w[k] * ga;
+        g[i + 1] += w[k] * gb;
+    }
+}
+
 /// Zeroes the point gradients `d` along the axes on which their points lie outside the unit
 /// cube, where the encoding clamps them.
 fn mask_outside(points: &[Vec3], d: &mut [Vec3]) {
@@ -422,13 +433,9 @@ impl HashGrid {
                     };
                     for_each_prefetched(points, look, targets, |j, idx, (cw, f)| {
                         let d = &d_enc[j * width..(j + 1) * width];
-                        let (ga, gb) = (lw * d[level * FEATURES], lw * d[level * FEATURES + 1]);
-                        part.push(self.point_grad(idx, f, (ga, gb), res));
-                        for k in 0..8 {
-                            let i = idx[k] - base;
-                            g[i] += cw[k] * ga;
-                            g[i + 1] += cw[k] * gb;
-                        }
+                        let gab = (lw * d[level * FEATURES], lw * d[level * FEATURES + 1]);
+                        part.push(self.point_grad(idx, f, gab, res));
+                        scatter(g, base, idx, cw, gab);
                     });
                 }
                 part
@@ -491,12 +498,13 @@ impl HashGrid {
                     let look = |p: Vec3| self.lookup(level, p);
                     for_each_prefetched(points, look, [(target, base)], |j, idx, cw| {
                         let d = &d_enc[j * width..(j + 1) * width];
-                        let (ga, gb) = (w * d[level * FEATURES], w * d[level * FEATURES + 1]);
-                        for k in 0..8 {
-                            let i = idx[k] - base;
-                            g[i] += cw[k] * ga;
-                            g[i + 1] += cw[k] * gb;
-                        }
+                        scatter(
+                            g,
+                            base,
+                            idx,
+                            cw,
+                            (w * d[level * FEATURES], w * d[level * FEATURES + 1]),
+                        );
                     });
                 }
             });

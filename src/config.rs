@@ -58,11 +58,14 @@ impl Bound {
 ///
 /// # Errors
 /// `(key, "must be <bound>, got <v>")` when it does not.
-pub fn check(key: &str, v: impl Into<f64>, bound: Bound) -> Result<(), (String, String)> {
-    let v = v.into();
-    if bound.holds(v) {
+pub fn check<T>(key: &str, v: T, bound: Bound) -> Result<(), (String, String)>
+where
+    T: Into<f64> + Copy + std::fmt::Display,
+{
+    if bound.holds(v.into()) {
         return Ok(());
     }
+    // `v` as given: an f32 widened to f64 would print digits that the file does not have.
     Err((key.to_owned(), format!("must be {}, got {v}", bound.text())))
 }
 
@@ -407,6 +410,8 @@ mod tests {
         let (key, why) = check("loss.eps", -2.5, Bound::Positive).unwrap_err();
         assert_eq!(key, "loss.eps");
         assert_eq!(why, "must be a finite number > 0, got -2.5");
+        let (_, why) = check("sift_triplets.ratio", 1.1f32, Bound::Fraction).unwrap_err();
+        assert_eq!(why, "must be in (0, 1], got 1.1");
         for bound in [
             Bound::Finite,
             Bound::Positive,

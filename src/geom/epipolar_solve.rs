@@ -16,6 +16,8 @@
 use glam::{DAffine3, DMat3, DVec3};
 use nalgebra::{DMatrix, DVector};
 
+use super::coplanarity::{huber, residual};
+
 /// One match between two cameras: camera-frame bearings (any length).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BearingMatch {
@@ -34,16 +36,6 @@ pub struct SolveReport {
     pub rms_px_after: f64,
     /// Accepted Levenberg-Marquardt steps.
     pub steps: usize,
-}
-
-/// The coplanarity residual `b̂ · (â × ĉ)` in f64 (0 where a vector has no length).
-fn residual(o_a: DVec3, a: DVec3, o_b: DVec3, c: DVec3) -> f64 {
-    let b = o_b - o_a;
-    let (lb, la, lc) = (b.length(), a.length(), c.length());
-    if lb < 1e-12 || la < 1e-12 || lc < 1e-12 {
-        return 0.0;
-    }
-    (b / lb).dot((a / la).cross(c / lc))
 }
 
 /// A camera's pose moved by `d` = (centre offset, rotation vector applied on the right).
@@ -73,15 +65,6 @@ fn pair_residual(pa: &DAffine3, pb: &DAffine3, m: &BearingMatch, focal: f64) -> 
             pb.translation,
             pb.matrix3 * m.bearings[1],
         )
-}
-
-/// Huber weight of IRLS (`rho'(r) / r`) and loss.
-fn huber(r: f64, delta: f64) -> (f64, f64) {
-    if r.abs() <= delta {
-        (1.0, 0.5 * r * r)
-    } else {
-        (delta / r.abs(), delta * (r.abs() - 0.5 * delta))
-    }
 }
 
 fn cost(poses: &[DAffine3], matches: &[BearingMatch], focal: f64, delta: f64) -> f64 {

@@ -11,6 +11,7 @@
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
 pub mod code_ate;
+pub mod coplanarity;
 pub mod epipolar_solve;
 pub mod euler;
 pub mod path;

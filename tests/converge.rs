@@ -197,7 +197,8 @@ fn poses_converge_from_a_random_start_and_not_with_the_pose_gradient_cut() {
     );
 
     // Registration, which gives test views their poses, agrees with training (seed 0: up to
-    // 0.37 deg and 5.3 % of the trained path, from 15-37 matches of a 96x72 view).
+    // 0.26 deg and 4.6 % of the trained path, from 1214-2294 2D-3D matches of a 96x72 view in
+    // every triplet that holds it; 0.37 deg and 5.3 % from one triplet's 15-37).
     let (rot, pos) = registration_errors(&run);
     assert!(
         rot <= 0.5 && pos <= 0.1,

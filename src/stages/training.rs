@@ -166,6 +166,7 @@ pub fn build_setup(
             is_test: split.is_test.clone(),
             train_triplets,
             pose_order: order,
+            triplets: usable.iter().map(|t| view(t)).collect(),
             space,
         },
         t_range: if ndc { (0.0, 1.0) } else { (near, far) },

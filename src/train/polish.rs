@@ -42,31 +42,27 @@ fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3
     camera_direction(&setup.cameras[t.frames[k]], c[k][0], c[k][1]).as_dvec3()
 }
 
-/// Moves `pose`, a view's registered world_from_camera (`t.frames[k]` is the view), to the
-/// epipolar minimum of its correspondences in triplet `t` with those of the triplet's other
-/// frames that have a pose in `poses`, which stay fixed. `None`, with `pose` unchanged, when
-/// fewer than [`MIN_VIEW_MATCHES`] such matches exist or the polish does not lower the residual.
+/// Moves `pose`, a view's registered world_from_camera, to the epipolar minimum of its
+/// correspondences in the triplets `views` (each with the view's place in it) with those of the
+/// triplets' other frames that [`source_pose`] gives a pose, which stay fixed. `None`, with
+/// `pose` unchanged, when fewer than [`MIN_VIEW_MATCHES`] such matches exist or the polish does
+/// not lower the residual.
 pub fn polish_view(
     setup: &Setup,
-    t: &TripletView,
-    k: usize,
+    views: &[(&TripletView, usize)],
     poses: &[Option<Affine3A>],
     pose: &mut Affine3A,
 ) -> Option<SolveReport> {
-    let frame = t.frames[k];
-    let others: Vec<usize> = (0..3)
-        .filter(|s| *s != k && poses[t.frames[*s]].is_some())
-        .collect();
-    let matches: Vec<BearingMatch> = t
-        .correspondences
-        .iter()
-        .flat_map(|c| {
-            others.iter().map(move |s| BearingMatch {
-                cameras: [frame, t.frames[*s]],
-                bearings: [bearing(setup, t, c, k), bearing(setup, t, c, *s)],
-            })
-        })
-        .collect();
+    let frame = views.first()?.0.frames[views[0].1];
+    let mut matches = Vec::new();
+    for (t, k) in views {
+        for s in (0..3).filter(|s| source_pose(setup, poses, frame, t.frames[*s]).is_some()) {
+            matches.extend(t.correspondences.iter().map(|c| BearingMatch {
+                cameras: [frame, t.frames[s]],
+                bearings: [bearing(setup, t, c, *k), bearing(setup, t, c, s)],
+            }));
+        }
+    }
     if matches.len() < MIN_VIEW_MATCHES {
         return None;
     }
@@ -82,6 +78,19 @@ pub fn polish_view(
         *pose = world[frame].as_affine3a();
         report
     })
+}
+
+/// The pose of `other` that registering `frame` may lean on: a training view's, other than
+/// `frame`, where `poses` has one (a registered test view's pose is itself an estimate).
+pub fn source_pose(
+    setup: &Setup,
+    poses: &[Option<Affine3A>],
+    frame: usize,
+    other: usize,
+) -> Option<Affine3A> {
+    (other != frame && !setup.is_test[other])
+        .then(|| poses[other])
+        .flatten()
 }
 
 /// Every pair of every training triplet's correspondences, as camera-frame bearings.

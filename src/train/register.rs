@@ -1,19 +1,19 @@
 //! Registration of a view that training gave no pose (a test view under per-frame poses), as
-//! SfM registers a new image: the 3D points of its SIFT correspondences are read off the field
-//! along the rays of an already posed view (the expected point of each ray), and the view's
-//! world_from_camera is solved from those 2D-3D matches by PnP inside RANSAC (OpenCV's
-//! `solvePnPRansac`), then polished by the epipolar constraint of those correspondences with
-//! the posed views ([`polish_view`]). Nothing here trains: the field and the other poses are
-//! only read.
+//! SfM registers a new image: the 3D points of its SIFT correspondences, in every triplet that
+//! holds it, are read off the field along the rays of the triplet's posed training views (the
+//! expected point of each ray), and the view's world_from_camera is solved from those 2D-3D
+//! matches by PnP inside RANSAC (OpenCV's `solvePnPRansac`), then polished by the epipolar
+//! constraint of those correspondences with the posed views ([`polish_view`]). Nothing here
+//! trains: the field and the other poses are only read.
 
 use glam::{Affine3A, Mat3, Vec3};
 use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
 use super::eval::render_pixels;
-use super::polish::polish_view;
+use super::polish::{polish_view, source_pose};
 use super::rays::Space;
-use super::state::{Setup, TrainState, current_poses};
+use super::state::{Setup, TrainState, TripletView, current_poses};
 use crate::geom::Pinhole;
 use crate::render::batch::{Fields, Sampling};
 
@@ -169,9 +169,9 @@ pub fn field_points(
 }
 
 /// Registers every frame of `setup.pose_order` that has no pose in `poses`, in that order,
-/// against the triplet that poses it: the correspondences' points come from its anchor (if
-/// posed, else its other view), their pixels from the frame. Solved poses are written into
-/// `poses`; each attempt is returned with its frame.
+/// from every triplet of `setup.triplets` that holds it: the correspondences' points come from
+/// the triplets' posed training views ([`source_pose`]), their pixels from the frame. Solved
+/// poses are written into `poses`; each attempt is returned with its frame.
 pub fn register_unposed(
     fields: Fields<'_>,
     setup: &Setup,
@@ -179,39 +179,44 @@ pub fn register_unposed(
     poses: &mut [Option<Affine3A>],
 ) -> Vec<(usize, Result<Registration, RegisterError>)> {
     let mut out = Vec::new();
-    for (frame, t) in &setup.pose_order {
-        if poses[*frame].is_some() {
+    for (frame, _) in &setup.pose_order {
+        let frame = *frame;
+        if poses[frame].is_some() {
             continue;
         }
-        let k = usize::from(t.frames[2] == *frame) + 1;
-        let source = [0, 3 - k]
-            .into_iter()
-            .find_map(|s| poses[t.frames[s]].map(|pose| (s, pose)));
-        let mut result = match source {
-            None => Err(RegisterError::NoPosedAnchor),
-            Some((s, pose)) => {
+        let views: Vec<(&TripletView, usize)> = setup
+            .triplets
+            .iter()
+            .filter_map(|t| t.frames.iter().position(|f| *f == frame).map(|k| (t, k)))
+            .collect();
+        let (mut world, mut image, mut sources) = (Vec::new(), Vec::new(), 0);
+        for (t, k) in &views {
+            for s in 0..3 {
+                let Some(pose) = source_pose(setup, poses, frame, t.frames[s]) else {
+                    continue;
+                };
+                sources += 1;
                 let pixels: Vec<[f32; 2]> = t.correspondences.iter().map(|c| c[s]).collect();
-                let points = field_points(
-                    fields,
-                    &setup.cameras[t.frames[s]],
-                    &pose,
-                    &pixels,
-                    &setup.space,
-                    sampling,
-                );
-                let (world, image): (Vec<Vec3>, Vec<[f32; 2]>) = points
-                    .iter()
-                    .zip(&t.correspondences)
-                    .filter_map(|(p, c)| p.map(|p| (p, c[k])))
-                    .unzip();
-                solve_pnp(&world, &image, &setup.cameras[*frame])
+                let camera = &setup.cameras[t.frames[s]];
+                let points = field_points(fields, camera, &pose, &pixels, &setup.space, sampling);
+                for (p, c) in points.iter().zip(&t.correspondences) {
+                    if let Some(p) = p {
+                        world.push(*p);
+                        image.push(c[*k]);
+                    }
+                }
             }
+        }
+        let mut result = if sources == 0 {
+            Err(RegisterError::NoPosedAnchor)
+        } else {
+            solve_pnp(&world, &image, &setup.cameras[frame])
         };
         if let Ok(r) = &mut result {
-            polish_view(setup, t, k, poses, &mut r.pose);
-            poses[*frame] = Some(r.pose);
+            polish_view(setup, &views, poses, &mut r.pose);
+            poses[frame] = Some(r.pose);
         }
-        out.push((*frame, result));
+        out.push((frame, result));
     }
     out
 }

@@ -40,6 +40,9 @@ pub struct Setup {
     /// Per frame: the triplet (anchor, i, j; anchor with the fewest hops) whose forward pass
     /// gives its pose, in an order where every anchor comes before the frames it poses.
     pub pose_order: Vec<(usize, TripletView)>,
+    /// Every triplet whose anchor is reached, test views' included: what a view that training
+    /// leaves without a pose is registered from ([`super::register`]).
+    pub triplets: Vec<TripletView>,
     /// How rays are warped.
     pub space: Space,
 }

@@ -44,7 +44,7 @@ fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3
 
 /// Moves `pose`, a view's registered world_from_camera, to the epipolar minimum of its
 /// correspondences in the triplets `views` (each with the view's place in it) with those of the
-/// triplets' other frames that [`source_pose`] gives a pose, which stay fixed. `None`, with
+/// triplets' other frames that [`sources`] gives, which stay fixed. `None`, with
 /// `pose` unchanged, when fewer than [`MIN_VIEW_MATCHES`] such matches exist or the polish does
 /// not lower the residual.
 pub fn polish_view(
@@ -55,13 +55,11 @@ pub fn polish_view(
 ) -> Option<SolveReport> {
     let frame = views.first()?.0.frames[views[0].1];
     let mut matches = Vec::new();
-    for (t, k) in views {
-        for s in (0..3).filter(|s| source_pose(setup, poses, frame, t.frames[*s]).is_some()) {
-            matches.extend(t.correspondences.iter().map(|c| BearingMatch {
-                cameras: [frame, t.frames[s]],
-                bearings: [bearing(setup, t, c, *k), bearing(setup, t, c, s)],
-            }));
-        }
+    for (t, k, s, _) in sources(setup, views, poses) {
+        matches.extend(t.correspondences.iter().map(|c| BearingMatch {
+            cameras: [frame, t.frames[s]],
+            bearings: [bearing(setup, t, c, k), bearing(setup, t, c, s)],
+        }));
     }
     if matches.len() < MIN_VIEW_MATCHES {
         return None;
@@ -80,17 +78,22 @@ pub fn polish_view(
     })
 }
 
-/// The pose of `other` that registering `frame` may lean on: a training view's, other than
-/// `frame`, where `poses` has one (a registered test view's pose is itself an estimate).
-pub fn source_pose(
-    setup: &Setup,
-    poses: &[Option<Affine3A>],
-    frame: usize,
-    other: usize,
-) -> Option<Affine3A> {
-    (other != frame && !setup.is_test[other])
-        .then(|| poses[other])
-        .flatten()
+/// What registering a view may lean on, for the triplets `views` that hold it (each with the
+/// view's place `k` in it): `(triplet, k, s, pose)` for each of the triplet's other frames `s`
+/// that is a training view with a pose in `poses` (a registered test view's pose is itself an
+/// estimate).
+pub fn sources<'a>(
+    setup: &'a Setup,
+    views: &'a [(&'a TripletView, usize)],
+    poses: &'a [Option<Affine3A>],
+) -> impl Iterator<Item = (&'a TripletView, usize, usize, Affine3A)> + 'a {
+    views.iter().flat_map(move |&(t, k)| {
+        (0..3).filter_map(move |s| {
+            let other = t.frames[s];
+            let pose = (s != k && !setup.is_test[other]).then(|| poses[other]);
+            pose.flatten().map(|p| (t, k, s, p))
+        })
+    })
 }
 
 /// Every pair of every training triplet's correspondences, as camera-frame bearings.

@@ -11,7 +11,7 @@ use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
 use super::eval::render_pixels;
-use super::polish::{polish_view, source_pose};
+use super::polish::{polish_view, sources};
 use super::rays::Space;
 use super::state::{Setup, TrainState, TripletView, current_poses};
 use crate::geom::Pinhole;
@@ -170,7 +170,7 @@ pub fn field_points(
 
 /// Registers every frame of `setup.pose_order` that has no pose in `poses`, in that order,
 /// from every triplet of `setup.triplets` that holds it: the correspondences' points come from
-/// the triplets' posed training views ([`source_pose`]), their pixels from the frame. Solved
+/// the triplets' posed training views ([`sources`]), their pixels from the frame. Solved
 /// poses are written into `poses`; each attempt is returned with its frame.
 pub fn register_unposed(
     fields: Fields<'_>,
@@ -189,25 +189,20 @@ pub fn register_unposed(
             .iter()
             .filter_map(|t| t.frames.iter().position(|f| *f == frame).map(|k| (t, k)))
             .collect();
-        let (mut world, mut image, mut sources) = (Vec::new(), Vec::new(), 0);
-        for (t, k) in &views {
-            for s in 0..3 {
-                let Some(pose) = source_pose(setup, poses, frame, t.frames[s]) else {
-                    continue;
-                };
-                sources += 1;
-                let pixels: Vec<[f32; 2]> = t.correspondences.iter().map(|c| c[s]).collect();
-                let camera = &setup.cameras[t.frames[s]];
-                let points = field_points(fields, camera, &pose, &pixels, &setup.space, sampling);
-                for (p, c) in points.iter().zip(&t.correspondences) {
-                    if let Some(p) = p {
-                        world.push(*p);
-                        image.push(c[*k]);
-                    }
+        let (mut world, mut image, mut leaned_on) = (Vec::new(), Vec::new(), 0);
+        for (t, k, s, pose) in sources(setup, &views, poses) {
+            leaned_on += 1;
+            let pixels: Vec<[f32; 2]> = t.correspondences.iter().map(|c| c[s]).collect();
+            let camera = &setup.cameras[t.frames[s]];
+            let points = field_points(fields, camera, &pose, &pixels, &setup.space, sampling);
+            for (p, c) in points.iter().zip(&t.correspondences) {
+                if let Some(p) = p {
+                    world.push(*p);
+                    image.push(c[k]);
                 }
             }
         }
-        let mut result = if sources == 0 {
+        let mut result = if leaned_on == 0 {
             Err(RegisterError::NoPosedAnchor)
         } else {
             solve_pnp(&world, &image, &setup.cameras[frame])

@@ -9,6 +9,8 @@
 //!   the poses, one Adam step. `--render` also times render-only passes.
 //! - `pose-net`: the pose net's forward and a training step (forward, backward, Adam) on a
 //!   triplet stack of 9 x H x W.
+//! - `hash-grid`: the hash encoding's kernels alone, forward and fused backward, on points
+//!   along rays; `SANERF_SCALAR=1` runs the scalar kernels instead of the SIMD ones.
 
 use std::time::Instant;
 
@@ -19,6 +21,7 @@ use sanerf::geom::pose::{Pose6, compose, rays_backward};
 use sanerf::geom::rays::{Ray, ndc_ray, ndc_ray_backward, ray_from_pixel};
 use sanerf::nn::adam::{Adam, AdamConfig};
 use sanerf::nn::field::{Field, FieldConfig, FieldKind};
+use sanerf::nn::hash_grid::{HashGrid, HashGridConfig};
 use sanerf::nn::pose_net::PoseNet;
 use sanerf::render::batch::{Fields, Sampling, render, render_backward, render_for_backward};
 use sanerf::rng::SplitMix64;
@@ -84,6 +87,21 @@ enum Bench {
         /// Input width.
         #[arg(long, default_value_t = 504)]
         width: usize,
+    },
+    /// The hash encoding's forward and fused backward (point and table gradients), one thread.
+    HashGrid {
+        /// Rays; each gives `samples` points, sorted along it.
+        #[arg(long, default_value_t = 1024)]
+        rays: usize,
+        /// Points per ray.
+        #[arg(long, default_value_t = 128)]
+        samples: usize,
+        /// Entries per level, as a power of two.
+        #[arg(long, default_value_t = 19)]
+        log2_table: u32,
+        /// Measured repetitions; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
     },
 }
 
@@ -405,6 +423,71 @@ fn bench_pose_net(
     }))
 }
 
+/// Points along `rays` random rays across the unit cube (near z = 0 to far z = 1, as the NDC
+/// box maps them), `samples` each at sorted random depths: a training batch's coherence.
+fn ray_points(rays: usize, samples: usize, rng: &mut SplitMix64) -> Vec<Vec3> {
+    let mut out = Vec::with_capacity(rays * samples);
+    for _ in 0..rays {
+        let a = Vec3::new(rng.unit(), rng.unit(), 0.0) * 0.6 + Vec3::new(0.2, 0.2, 0.0);
+        let b = a + Vec3::new(rng.unit() - 0.5, rng.unit() - 0.5, 5.0) * 0.2;
+        let mut t: Vec<f32> = (0..samples).map(|_| rng.unit()).collect();
+        t.sort_by(f32::total_cmp);
+        out.extend(t.iter().map(|t| a + (b - a) * *t));
+    }
+    out
+}
+
+fn bench_hash_grid(
+    rays: usize,
+    samples: usize,
+    log2_table: u32,
+    reps: usize,
+) -> Result<serde_json::Value, String> {
+    let mut rng = SplitMix64::new(5);
+    let config = HashGridConfig {
+        log2_table,
+        ..HashGridConfig::default()
+    };
+    let grid = HashGrid::new(config, &mut || rng.unit());
+    let points = ray_points(rays, samples, &mut rng);
+    let d_enc: Vec<f32> = (0..points.len() * grid.width())
+        .map(|_| rng.unit() - 0.5)
+        .collect();
+    let mut grad = vec![0.0; grid.table.len()];
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+    let mut check = 0.0f64;
+    pool.install(|| {
+        for _ in 0..=reps {
+            let t = Instant::now();
+            let enc = grid.forward(&points);
+            fwd.push(t.elapsed().as_secs_f64());
+            check += f64::from(enc[enc.len() / 2]);
+            let t = Instant::now();
+            let d = grid.backward(&[(&points, &d_enc)], &mut grad);
+            bwd.push(t.elapsed().as_secs_f64());
+            check += f64::from(d[0][0].x);
+        }
+    });
+    // The first repetition warms the caches and faults the buffers in.
+    let (f, b) = (median(fwd[1..].to_vec()), median(bwd[1..].to_vec()));
+    let lookups = (points.len() * grid.resolutions.len()) as f64;
+    Ok(serde_json::json!({
+        "points": points.len(),
+        "levels": grid.resolutions.len(),
+        "log2_table": log2_table,
+        "kernel": if std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1") { "scalar" } else { "simd where the CPU has it" },
+        "forward_points_per_s": round(points.len() as f64 / f, 0),
+        "backward_points_per_s": round(points.len() as f64 / b, 0),
+        "forward_ns_per_point_level": round(f / lookups * 1e9, 2),
+        "backward_ns_per_point_level": round(b / lookups * 1e9, 2),
+        "checksum": check,
+    }))
+}
+
 fn main() -> std::process::ExitCode {
     sanerf::retain_freed_memory();
     let args = Args::parse();
@@ -435,6 +518,12 @@ fn main() -> std::process::ExitCode {
             height,
             width,
         } => bench_pose_net(threads, reps.max(1), height, width),
+        Bench::HashGrid {
+            rays,
+            samples,
+            log2_table,
+            reps,
+        } => bench_hash_grid(rays, samples, log2_table, reps.max(1)),
     };
     match result {
         Ok(v) => {

@@ -13,27 +13,62 @@
 //! so each looks its corners up 8 points ahead and prefetches them (`for_each_prefetched`):
 //! measured with `sanerf-bench train-step --field hashgrid` (1 thread, loaded machine), 2.4x
 //! the render rate and 1.8x the training rate of the same loops without it.
+//!
+//! On a CPU with AVX2 the level kernels run as `hash_avx2`'s, 8 points a vector, with
+//! the same results bit for bit; `SANERF_SCALAR=1` in the environment keeps the scalar ones
+//! (for comparisons).
 
 use glam::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+#[cfg(target_arch = "x86_64")]
+use super::hash_avx2 as avx2;
+
+/// Where there are no SIMD kernels, the scalar ones run.
+#[cfg(not(target_arch = "x86_64"))]
+mod avx2 {
+    use super::{Level, Vec3};
+
+    pub(crate) fn forward_level(
+        _: &Level<'_>,
+        _: &[Vec3],
+        _: f32,
+        _: (usize, usize),
+        _: &mut [f32],
+    ) -> bool {
+        false
+    }
+
+    pub(crate) fn backward_level(
+        _: &Level<'_>,
+        _: &[Vec3],
+        _: &[f32],
+        _: f32,
+        _: (usize, usize),
+        _: Option<&mut Vec<Vec3>>,
+        _: Option<&mut [f32]>,
+    ) -> bool {
+        false
+    }
+}
+
 /// Features per table entry.
 pub const FEATURES: usize = 2;
-const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
+pub(crate) const PRIMES: [u32; 3] = [1, 2_654_435_761, 805_459_861];
 /// How many points ahead the kernels look up and prefetch a level's table entries.
 const AHEAD: usize = 8;
 
 /// Where a kernel's prefetches go: a slice's start and length, held as an address so that the
 /// kernel may write the slice meanwhile (a prefetch reads nothing into the program).
 #[derive(Clone, Copy)]
-struct Target {
+pub(crate) struct Target {
     start: *const f32,
     len: usize,
 }
 
 impl Target {
-    fn of(slice: &[f32]) -> Self {
+    pub(crate) fn of(slice: &[f32]) -> Self {
         Self {
             start: slice.as_ptr(),
             len: slice.len(),
@@ -43,7 +78,7 @@ impl Target {
     /// Asks the CPU to start loading the cache line of element `i`: a hint that changes no
     /// result.
     #[inline(always)]
-    fn prefetch(self, i: usize) {
+    pub(crate) fn prefetch(self, i: usize) {
         if i >= self.len {
             return;
         }
@@ -70,15 +105,15 @@ impl Target {
 /// by latency, so the lookups run [`AHEAD`] points early, in a ring, and each prefetches its
 /// entries of every `(target, base)` (indexed by offset minus `base`) for when its point comes.
 #[inline(always)]
-fn for_each_prefetched<T: Copy + Default, const N: usize>(
+fn for_each_prefetched<T: Copy + Default>(
     points: &[Vec3],
     look: impl Fn(Vec3) -> ([usize; 8], T),
-    targets: [(Target, usize); N],
+    targets: &[(Target, usize)],
     mut f: impl FnMut(usize, [usize; 8], T),
 ) {
     let fetch = |p: Vec3| {
         let l = look(p);
-        for (target, base) in targets {
+        for &(target, base) in targets {
             l.0.iter().for_each(|i| target.prefetch(i - base));
         }
         l
@@ -114,6 +149,25 @@ fn mask_outside(points: &[Vec3], d: &mut [Vec3]) {
         let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
         *d *= Vec3::new(inside(p.x), inside(p.y), inside(p.z));
     }
+}
+
+/// Whether the level kernels run as SIMD: where the CPU has them (see [`super::hash_avx2`]),
+/// unless `SANERF_SCALAR` is set to `1` (read once).
+fn simd() -> bool {
+    static SCALAR: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    !*SCALAR.get_or_init(|| std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1"))
+}
+
+/// One level of a grid as the SIMD kernels see it.
+pub(crate) struct Level<'a> {
+    /// The level's entries, [`FEATURES`] floats each.
+    pub(crate) table: &'a [f32],
+    /// Its grid resolution.
+    pub(crate) res: u32,
+    /// Whether its `(res + 1)^3` vertices index the table directly (else they are hashed).
+    pub(crate) dense: bool,
+    /// Entries minus one (a power of two minus one).
+    pub(crate) mask: u32,
 }
 
 /// Shape of a hash encoding.
@@ -213,6 +267,17 @@ impl HashGrid {
 
     fn table_len(&self) -> usize {
         1usize << self.config.log2_table
+    }
+
+    fn level(&self, level: usize) -> Level<'_> {
+        let (res, size) = (self.resolutions[level], self.table_len());
+        let per_level = size * FEATURES;
+        Level {
+            table: &self.table[level * per_level..(level + 1) * per_level],
+            res,
+            dense: (u64::from(res) + 1).pow(3) <= size as u64,
+            mask: (size - 1) as u32,
+        }
     }
 
     fn corners(&self, level: usize, p: Vec3) -> Corners {
@@ -315,6 +380,10 @@ impl HashGrid {
     /// Level by level over all points, so that a level's table stays in cache; checked against
     /// [`HashGrid::forward_reference`].
     pub fn forward(&self, points: &[Vec3]) -> Vec<f32> {
+        self.forward_as(points, simd())
+    }
+
+    fn forward_as(&self, points: &[Vec3], simd: bool) -> Vec<f32> {
         let width = self.width();
         let mut out = vec![0.0; points.len() * width];
         for level in 0..self.resolutions.len() {
@@ -322,18 +391,27 @@ impl HashGrid {
             if lw == 0.0 {
                 continue;
             }
+            let at = (width, level * FEATURES);
+            if simd && avx2::forward_level(&self.level(level), points, lw, at, &mut out) {
+                continue;
+            }
             let look = |p: Vec3| self.lookup(level, p);
-            for_each_prefetched(points, look, [(Target::of(&self.table), 0)], |i, idx, w| {
-                let row = &mut out[i * width..(i + 1) * width];
-                let (mut a, mut b) = (0.0f32, 0.0f32);
-                for k in 0..8 {
-                    let e = &self.table[idx[k]..idx[k] + 2];
-                    a += w[k] * e[0];
-                    b += w[k] * e[1];
-                }
-                row[level * FEATURES] = lw * a;
-                row[level * FEATURES + 1] = lw * b;
-            });
+            for_each_prefetched(
+                points,
+                look,
+                &[(Target::of(&self.table), 0)],
+                |i, idx, w| {
+                    let row = &mut out[i * width..(i + 1) * width];
+                    let (mut a, mut b) = (0.0f32, 0.0f32);
+                    for k in 0..8 {
+                        let e = &self.table[idx[k]..idx[k] + 2];
+                        a += w[k] * e[0];
+                        b += w[k] * e[1];
+                    }
+                    row[level * FEATURES] = lw * a;
+                    row[level * FEATURES + 1] = lw * b;
+                },
+            );
         }
         out
     }
@@ -361,26 +439,70 @@ impl HashGrid {
     /// The gradient with respect to the points from `d_enc` (`points.len() * width()`).
     /// Points outside the unit cube get zero along the clamped axes.
     pub fn backward_points(&self, points: &[Vec3], d_enc: &[f32]) -> Vec<Vec3> {
-        let width = self.width();
+        self.backward_points_as(points, d_enc, simd())
+    }
+
+    fn backward_points_as(&self, points: &[Vec3], d_enc: &[f32], simd: bool) -> Vec<Vec3> {
         let mut out = vec![Vec3::ZERO; points.len()];
+        let mut part = Vec::with_capacity(points.len());
         for level in 0..self.resolutions.len() {
-            let lw = self.weight(level);
-            if lw == 0.0 {
+            if self.weight(level) == 0.0 {
                 continue;
             }
-            let res = self.resolutions[level] as f32;
-            let look = |p: Vec3| {
-                let (idx, _, f) = self.lookup_frac(level, p);
-                (idx, f)
-            };
-            for_each_prefetched(points, look, [(Target::of(&self.table), 0)], |i, idx, f| {
-                let g = &d_enc[i * width..(i + 1) * width];
-                let (ga, gb) = (lw * g[level * FEATURES], lw * g[level * FEATURES + 1]);
-                out[i] += self.point_grad(idx, f, (ga, gb), res);
-            });
+            part.clear();
+            self.backward_level(level, (points, d_enc), Some(&mut part), None, simd);
+            out.iter_mut().zip(&part).for_each(|(a, b)| *a += *b);
         }
         mask_outside(points, &mut out);
         out
+    }
+
+    /// One level's backward work on a batch of `points` whose encoding's gradient is
+    /// `d_enc`: each point's part of its gradient pushed onto `part`, and the table's gradient
+    /// scattered into `grad` (the level's slice of the table's gradient), each where given.
+    fn backward_level(
+        &self,
+        level: usize,
+        (points, d_enc): (&[Vec3], &[f32]),
+        mut part: Option<&mut Vec<Vec3>>,
+        mut grad: Option<&mut [f32]>,
+        simd: bool,
+    ) {
+        let (width, lw) = (self.width(), self.weight(level));
+        let at = (width, level * FEATURES);
+        let lv = self.level(level);
+        if simd
+            && avx2::backward_level(
+                &lv,
+                points,
+                d_enc,
+                lw,
+                at,
+                part.as_deref_mut(),
+                grad.as_deref_mut(),
+            )
+        {
+            return;
+        }
+        let (base, res) = (level * lv.table.len(), lv.res as f32);
+        let mut targets = vec![(Target::of(&self.table), 0)];
+        if let Some(g) = grad.as_deref() {
+            targets.push((Target::of(g), base));
+        }
+        let look = |p: Vec3| {
+            let (idx, w, f) = self.lookup_frac(level, p);
+            (idx, (w, f))
+        };
+        for_each_prefetched(points, look, &targets, |j, idx, (cw, f)| {
+            let d = &d_enc[j * width..(j + 1) * width];
+            let gab = (lw * d[level * FEATURES], lw * d[level * FEATURES + 1]);
+            if let Some(part) = part.as_deref_mut() {
+                part.push(self.point_grad(idx, f, gab, res));
+            }
+            if let Some(g) = grad.as_deref_mut() {
+                scatter(g, base, idx, cw, gab);
+            }
+        });
     }
 
     /// One level's part of a point's gradient: the gradient `(ga, gb)` of the level's two
@@ -412,35 +534,37 @@ impl HashGrid {
     /// the parts are summed in level order, so that both results are bit-identical to those
     /// two functions' for any thread count.
     pub fn backward(&self, batches: &[(&[Vec3], &[f32])], grad: &mut [f32]) -> Vec<Vec<Vec3>> {
-        let width = self.width();
+        self.backward_as(batches, grad, true, simd())
+    }
+
+    /// [`HashGrid::backward`], with the points' gradients only when `points` (else empty).
+    fn backward_as(
+        &self,
+        batches: &[(&[Vec3], &[f32])],
+        grad: &mut [f32],
+        points: bool,
+        simd: bool,
+    ) -> Vec<Vec<Vec3>> {
         let per_level = self.table_len() * FEATURES;
         let total: usize = batches.iter().map(|(p, _)| p.len()).sum();
         let parts: Vec<Vec<Vec3>> = grad
             .par_chunks_mut(per_level)
             .enumerate()
             .map(|(level, g)| {
-                let lw = self.weight(level);
-                if lw == 0.0 {
+                if self.weight(level) == 0.0 {
                     return Vec::new();
                 }
-                let (base, res) = (level * per_level, self.resolutions[level] as f32);
-                let targets = [(Target::of(&self.table), 0), (Target::of(g), base)];
-                let mut part = Vec::with_capacity(total);
-                for (points, d_enc) in batches {
-                    let look = |p: Vec3| {
-                        let (idx, w, f) = self.lookup_frac(level, p);
-                        (idx, (w, f))
-                    };
-                    for_each_prefetched(points, look, targets, |j, idx, (cw, f)| {
-                        let d = &d_enc[j * width..(j + 1) * width];
-                        let gab = (lw * d[level * FEATURES], lw * d[level * FEATURES + 1]);
-                        part.push(self.point_grad(idx, f, gab, res));
-                        scatter(g, base, idx, cw, gab);
-                    });
+                let mut part = Vec::with_capacity(if points { total } else { 0 });
+                for batch in batches {
+                    let p = points.then_some(&mut part);
+                    self.backward_level(level, *batch, p, Some(&mut *g), simd);
                 }
                 part
             })
             .collect();
+        if !points {
+            return Vec::new();
+        }
         let mut out = Vec::with_capacity(batches.len());
         let mut first = 0;
         for (points, _) in batches {
@@ -483,31 +607,7 @@ impl HashGrid {
     /// Adds the tables' gradient from every `(points, d_enc)` batch to `grad` (the table's
     /// length). One rayon task per level; within a level, batches and points in order.
     pub fn accumulate_table_grad(&self, batches: &[(&[Vec3], &[f32])], grad: &mut [f32]) {
-        let width = self.width();
-        let per_level = self.table_len() * FEATURES;
-        grad.par_chunks_mut(per_level)
-            .enumerate()
-            .for_each(|(level, g)| {
-                let base = level * per_level;
-                let w = self.weight(level);
-                if w == 0.0 {
-                    return;
-                }
-                let target = Target::of(g);
-                for (points, d_enc) in batches {
-                    let look = |p: Vec3| self.lookup(level, p);
-                    for_each_prefetched(points, look, [(target, base)], |j, idx, cw| {
-                        let d = &d_enc[j * width..(j + 1) * width];
-                        scatter(
-                            g,
-                            base,
-                            idx,
-                            cw,
-                            (w * d[level * FEATURES], w * d[level * FEATURES + 1]),
-                        );
-                    });
-                }
-            });
+        self.backward_as(batches, grad, false, simd());
     }
 }
 
@@ -640,6 +740,44 @@ mod tests {
         let mut one = vec![0.0; g.table.len()];
         pool.install(|| g.accumulate_table_grad(&[(&pts, &d_enc)], &mut one));
         assert_eq!(one, grad);
+    }
+
+    #[test]
+    fn the_simd_kernels_equal_the_scalar_ones_bit_for_bit() {
+        #[cfg(target_arch = "x86_64")]
+        if !avx2::available() {
+            eprintln!("this CPU has no AVX2: the SIMD kernels are not run here");
+        }
+        // All levels hashed but the first; dense and hashed ones; point counts that leave a
+        // partial block of 8 and one that is a single partial block.
+        for (log2, n) in [(8, 301), (14, 300), (14, 3), (20, 77)] {
+            let mut g = grid(log2);
+            g.set_progress(0.6);
+            let mut pts = points(n);
+            // Outside the cube, on its faces, and NaN: the clamp's cases.
+            pts[1] = Vec3::new(1.2, -0.5, 0.5);
+            pts[2] = Vec3::new(1.0, 0.0, f32::NAN);
+            assert_eq!(
+                g.forward_as(&pts, true),
+                g.forward_as(&pts, false),
+                "forward, 2^{log2}"
+            );
+            let d_enc = test_values(12, pts.len() * g.width());
+            assert_eq!(
+                g.backward_points_as(&pts, &d_enc, true),
+                g.backward_points_as(&pts, &d_enc, false),
+                "point gradients, 2^{log2}"
+            );
+            let (mut simd, mut scalar) = (vec![0.0; g.table.len()], vec![0.0; g.table.len()]);
+            let batches = [
+                (pts.as_slice(), d_enc.as_slice()),
+                (&pts[..n / 2], &d_enc[..n / 2 * g.width()]),
+            ];
+            let a = g.backward_as(&batches, &mut simd, true, true);
+            let b = g.backward_as(&batches, &mut scalar, true, false);
+            assert_eq!(a, b, "fused point gradients, 2^{log2}");
+            assert!(simd == scalar, "table gradient, 2^{log2}");
+        }
     }
 
     #[test]

@@ -6,6 +6,9 @@
 //! - [`conv`]: Conv2d (im2col + GEMM) and global average pooling, with backward passes.
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
+//! - [`hash_grid`]: instant-ngp's multiresolution hash encoding, forward and backward; its
+//!   level kernels run as AVX2 (`hash_avx2`, bit-identical to the scalar ones) where the CPU
+//!   has it.
 //!
 //! GEMM comes from `gemm` 0.18 (runtime AVX/FMA dispatch), behind a safe, bounds-checked
 //! wrapper. On the hash-grid field's shapes (6144 rows of 32 or 64 into 64 or 4, one thread)
@@ -17,6 +20,8 @@ pub mod adam;
 pub mod conv;
 pub mod field;
 pub mod gemm;
+#[cfg(target_arch = "x86_64")]
+mod hash_avx2;
 pub mod hash_grid;
 pub mod layers;
 pub mod pose_net;

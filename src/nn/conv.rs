@@ -7,6 +7,8 @@ use super::gemm::{Layout, gemm};
 
 /// im2col columns per tile of output rows (see [`Conv2d::forward`]).
 const TILE_COLUMNS: usize = 2048;
+/// Fewest tiles a layer is split into (where it has as many output rows).
+const MIN_TILES: usize = 4;
 
 /// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -89,27 +91,53 @@ impl Conv2d {
         }
     }
 
-    /// `(inputs * k * k) x (rows * ow)` patches of `x` for the output rows `rows`.
-    fn im2col(&self, x: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
+    /// `x` (rows of `w`) with each row's columns grouped by their remainder modulo the
+    /// stride, in order within a group: a run of [`Conv2d::for_each_run`], every stride-th
+    /// pixel of a row, is then contiguous, and im2col copies it as a slice (it gathered it
+    /// element by element). Stride 1 leaves `x` as it is.
+    fn by_phase<'a>(&self, x: &'a [f32], w: usize) -> std::borrow::Cow<'a, [f32]> {
+        let s = self.stride;
+        if s == 1 || w == 0 {
+            return std::borrow::Cow::Borrowed(x);
+        }
+        let mut out = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(w) {
+            for r in 0..s.min(w) {
+                out.extend(row[r..].iter().step_by(s));
+            }
+        }
+        std::borrow::Cow::Owned(out)
+    }
+
+    /// Where column `cx` of a row of `w` lies in [`Conv2d::by_phase`]'s order.
+    fn phase_column(&self, w: usize, cx: usize) -> usize {
+        let s = self.stride;
+        (0..cx % s).map(|q| (w - q).div_ceil(s)).sum::<usize>() + cx / s
+    }
+
+    /// `(inputs * k * k) x (rows * ow)` patches for the output rows `rows` of the image whose
+    /// [`Conv2d::by_phase`] order is `xs`.
+    fn im2col(&self, xs: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
         let (_, ow) = self.output_size(h, w);
         let mut cols = vec![0.0; self.inputs * self.kernel * self.kernel * rows.len() * ow];
-        let s = self.stride;
         self.for_each_run(h, w, rows, 0..h, |col, pixel, len| {
-            let src = x[pixel..].iter().step_by(s);
-            cols[col..col + len]
-                .iter_mut()
-                .zip(src)
-                .for_each(|(c, v)| *c = *v);
+            let cx = pixel % w.max(1);
+            let src = pixel - cx + self.phase_column(w, cx);
+            cols[col..col + len].copy_from_slice(&xs[src..src + len]);
         });
         cols
     }
 
-    /// The output-row tiles the work is split into: each about [`TILE_COLUMNS`] columns of
-    /// im2col, so that a tile's patches stay in cache. Fixed by the shape alone, so the
-    /// result does not depend on the thread count.
+    /// The output-row tiles the work is split into: each at most about [`TILE_COLUMNS`]
+    /// columns of im2col, so that a tile's patches stay in cache, and at least [`MIN_TILES`]
+    /// of them where there are as many rows, so that the deep layers' few rows still split
+    /// between threads. Fixed by the shape alone, so the result does not depend on the
+    /// thread count.
     fn tiles(&self, h: usize, w: usize) -> Vec<std::ops::Range<usize>> {
         let (oh, ow) = self.output_size(h, w);
-        let r = (TILE_COLUMNS / ow.max(1)).max(1);
+        let r = (TILE_COLUMNS / ow.max(1))
+            .min(oh.div_ceil(MIN_TILES))
+            .max(1);
         (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect()
     }
 
@@ -118,12 +146,13 @@ impl Conv2d {
     pub fn forward(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
+        let xs = self.by_phase(x, w);
         let parts: Vec<(std::ops::Range<usize>, Vec<f32>)> = self
             .tiles(h, w)
             .into_par_iter()
             .map(|rows| {
                 let n = rows.len() * ow;
-                let cols = self.im2col(x, h, w, rows.clone());
+                let cols = self.im2col(&xs, h, w, rows.clone());
                 let mut y: Vec<f32> = self
                     .bias
                     .iter()
@@ -164,12 +193,13 @@ impl Conv2d {
         let ckk = self.inputs * self.kernel * self.kernel;
         let (k, p, s) = (self.kernel, self.padding(), self.stride);
         // Per tile: its dW, the first input row it reaches, and dx over the rows it reaches.
+        let xs = self.by_phase(x, w);
         let parts: Vec<(Vec<f32>, usize, Vec<f32>)> = self
             .tiles(h, w)
             .into_par_iter()
             .map(|rows| {
                 let n = rows.len() * ow;
-                let cols = self.im2col(x, h, w, rows.clone());
+                let cols = self.im2col(&xs, h, w, rows.clone());
                 let mut dy_t = Vec::with_capacity(self.outputs * n);
                 for o in 0..self.outputs {
                     let at = o * oh * ow + rows.start * ow;

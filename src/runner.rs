@@ -492,7 +492,7 @@ fn train(
         .unwrap_or(0);
     log::info!(
         "training: {} triplets of training views, reference frame {}, steps {start}..{steps}",
-        setup.setup.train_triplets.len(),
+        setup.setup.train.len(),
         setup.setup.reference
     );
     training::insert(world, setup, state, segment, steps.saturating_sub(1), hash)

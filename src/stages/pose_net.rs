@@ -347,8 +347,8 @@ fn pose_net_system(
 ) -> Result<(), PipelineError> {
     let s = &setup.setup;
     let state = &mut trainer.0;
-    let triplet = state.rng.below(s.train_triplets.len());
-    let frames = s.train_triplets[triplet].frames;
+    let triplet = state.rng.below(s.train.len());
+    let frames = s.train_triplet(triplet).frames;
     let (anchor, rel, source, anchor_pose) = match &state.frame_poses {
         Some(fp) => {
             let own = fp.pose(frames[0]).affine();

@@ -81,7 +81,7 @@ fn ray_batch_system(
     step: Res<Step>,
 ) -> Result<(), PipelineError> {
     let s = &setup.setup;
-    let t = &s.train_triplets[poses.triplet];
+    let t = s.train_triplet(poses.triplet);
     let views = [0, 1, 2].map(|k| View {
         image: &s.images[poses.frames[k]],
         camera: &s.cameras[poses.frames[k]],

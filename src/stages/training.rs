@@ -118,17 +118,16 @@ pub fn build_setup(
     // Training uses the triplets that pose a frame from an anchor one hop nearer the
     // reference (all of the reference's own triplets): a triplet between two frames of the
     // same hop would train on an anchor pose that is itself still being learned.
-    let train_triplets: Vec<TripletView> = usable
-        .iter()
-        .filter(|t| {
-            [t.anchor, t.i, t.j]
+    let train: Vec<usize> = (0..usable.len())
+        .filter(|&k| {
+            let t = usable[k];
+            let training = [t.anchor, t.i, t.j]
                 .iter()
-                .all(|&k| !split.is_test[k as usize])
+                .all(|&f| !split.is_test[f as usize]);
+            training && hop(t.i).max(hop(t.j)) == hop(t.anchor) + 1
         })
-        .filter(|t| hop(t.i).max(hop(t.j)) == hop(t.anchor) + 1)
-        .map(|t| view(t))
         .collect();
-    if train_triplets.is_empty() {
+    if train.is_empty() {
         return Err(PipelineError::Train {
             why: format!(
                 "no triplet of three training views (more than {min} correspondences) is reached from reference frame {r}; add overlapping images"
@@ -136,14 +135,14 @@ pub fn build_setup(
         });
     }
     // Each frame's pose: the first usable triplet (fewest anchor hops) that contains it.
-    let mut order: Vec<(usize, TripletView)> = Vec::new();
+    let mut order: Vec<(usize, usize)> = Vec::new();
     let mut placed = vec![false; n];
     placed[r] = true;
-    for t in &usable {
+    for (k, t) in usable.iter().enumerate() {
         for f in [t.i as usize, t.j as usize] {
             if !placed[f] && placed[t.anchor as usize] {
                 placed[f] = true;
-                order.push((f, view(t)));
+                order.push((f, k));
             }
         }
     }
@@ -164,9 +163,9 @@ pub fn build_setup(
             cameras: cams.0.clone(),
             reference: r,
             is_test: split.is_test.clone(),
-            train_triplets,
-            pose_order: order,
             triplets: usable.iter().map(|t| view(t)).collect(),
+            train,
+            pose_order: order,
             space,
         },
         t_range: if ndc { (0.0, 1.0) } else { (near, far) },

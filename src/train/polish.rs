@@ -99,7 +99,7 @@ pub fn sources<'a>(
 /// Every pair of every training triplet's correspondences, as camera-frame bearings.
 pub fn bearing_matches(setup: &Setup) -> Vec<BearingMatch> {
     let mut out = Vec::new();
-    for t in &setup.train_triplets {
+    for t in setup.train_triplets() {
         for c in &t.correspondences {
             for (a, b) in [(0, 1), (1, 2), (0, 2)] {
                 out.push(BearingMatch {
@@ -245,7 +245,7 @@ fn fit_net(
     world_from_camera: &[Affine3A],
     passes: usize,
 ) -> (f32, f32) {
-    let triplets = &setup.train_triplets;
+    let triplets: Vec<&TripletView> = setup.train_triplets().collect();
     let targets: Vec<[f32; OUTPUTS]> = triplets
         .iter()
         .map(|t| {

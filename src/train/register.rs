@@ -179,8 +179,7 @@ pub fn register_unposed(
     poses: &mut [Option<Affine3A>],
 ) -> Vec<(usize, Result<Registration, RegisterError>)> {
     let mut out = Vec::new();
-    for (frame, _) in &setup.pose_order {
-        let frame = *frame;
+    for (frame, _) in setup.pose_order() {
         if poses[frame].is_some() {
             continue;
         }

@@ -35,16 +35,36 @@ pub struct Setup {
     pub reference: usize,
     /// Test views: never in a loss.
     pub is_test: Vec<bool>,
-    /// Triplets whose three frames are training views and whose anchor is reached.
-    pub train_triplets: Vec<TripletView>,
-    /// Per frame: the triplet (anchor, i, j; anchor with the fewest hops) whose forward pass
-    /// gives its pose, in an order where every anchor comes before the frames it poses.
-    pub pose_order: Vec<(usize, TripletView)>,
-    /// Every triplet whose anchor is reached, test views' included: what a view that training
-    /// leaves without a pose is registered from ([`super::register`]).
+    /// Every triplet whose anchor is reached, test views' included, fewest anchor hops first:
+    /// what the two fields below index, and what a view that training leaves without a pose
+    /// is registered from ([`super::register`]).
     pub triplets: Vec<TripletView>,
+    /// The training triplets ([`Setup::train_triplet`]), as indices into `triplets`: those
+    /// of three training views whose anchor is one hop nearer the reference than the others.
+    pub train: Vec<usize>,
+    /// Per frame: the triplet (an index into `triplets`; anchor with the fewest hops) whose
+    /// forward pass gives its pose, in an order where every anchor comes before the frames it
+    /// poses ([`Setup::pose_order`]).
+    pub pose_order: Vec<(usize, usize)>,
     /// How rays are warped.
     pub space: Space,
+}
+
+impl Setup {
+    /// Training triplet `k` (of `train.len()`).
+    pub fn train_triplet(&self, k: usize) -> &TripletView {
+        &self.triplets[self.train[k]]
+    }
+
+    /// The training triplets, in order.
+    pub fn train_triplets(&self) -> impl ExactSizeIterator<Item = &TripletView> {
+        self.train.iter().map(|&k| &self.triplets[k])
+    }
+
+    /// The posed frames in pose order, each with the triplet whose forward pass poses it.
+    pub fn pose_order(&self) -> impl Iterator<Item = (usize, &TripletView)> {
+        self.pose_order.iter().map(|&(f, k)| (f, &self.triplets[k]))
+    }
 }
 
 /// The optimised parameters with their optimiser states, the RNG and the step: everything a
@@ -244,20 +264,20 @@ pub fn current_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>>
     poses[setup.reference] = Some(Affine3A::IDENTITY);
     if let Some(fp) = &state.frame_poses {
         // Per-frame poses of test views never move from their start: no pose.
-        for (frame, _) in &setup.pose_order {
-            if !setup.is_test[*frame] {
-                poses[*frame] = Some(fp.pose(*frame).affine());
+        for (frame, _) in setup.pose_order() {
+            if !setup.is_test[frame] {
+                poses[frame] = Some(fp.pose(frame).affine());
             }
         }
         return poses;
     }
-    for (frame, t) in &setup.pose_order {
+    for (frame, t) in setup.pose_order() {
         let Some(anchor) = poses[t.frames[0]] else {
             continue;
         };
         let (rel, _) = predict(&state.pose_net, &setup.images, t.frames);
-        let k = usize::from(t.frames[2] == *frame);
-        poses[*frame] = Some(compose(&anchor, rel[k]));
+        let k = usize::from(t.frames[2] == frame);
+        poses[frame] = Some(compose(&anchor, rel[k]));
     }
     poses
 }

@@ -132,12 +132,12 @@ fn sigmoid(v: f32) -> f32 {
     1.0 / (1.0 + (-v).exp())
 }
 
+/// A forward pass's activations: the encoding, each layer's input (kept when asked; the first
+/// is the encoding) and the head's raw output. A hidden layer's ReLU is differentiated from
+/// its output, the next layer's input (`relu(x) > 0` exactly where `x > 0`).
 struct Tape {
     enc: Vec<f32>,
-    /// Each layer's input.
     inputs: Vec<Vec<f32>>,
-    /// Each hidden layer's pre-activation.
-    pre: Vec<Vec<f32>>,
     raw: Vec<f32>,
 }
 
@@ -203,7 +203,6 @@ impl Field {
         let mut tape = Tape {
             enc: Vec::new(),
             inputs: Vec::new(),
-            pre: Vec::new(),
             raw: Vec::new(),
         };
         let mut h = enc.clone();
@@ -218,9 +217,6 @@ impl Field {
                 break;
             }
             h = relu(&y);
-            if keep {
-                tape.pre.push(y);
-            }
             if Self::skips(&self.config, i) {
                 let (w, e) = (self.config.hidden, enc.len() / n.max(1));
                 let mut cat = Vec::with_capacity(n * (w + e));
@@ -255,11 +251,12 @@ impl Field {
         self.forward_encoded(points, false).0
     }
 
-    /// As [`Field::forward`], and with `keep` the hash encoding of `points` (hashgrid; empty
-    /// otherwise), for [`Field::backward_encoded`] to reuse: it is most of a hash-grid
-    /// field's forward cost, where the MLP field's encoding is cheap to recompute.
+    /// As [`Field::forward`], and with `keep` what [`Field::backward_encoded`] reuses, a row
+    /// of floats a point: the hash encoding (hashgrid: most of its forward cost), or every
+    /// layer's input and the head's output (mlp: its layers are its cost; 2178 floats a point
+    /// with the paper's 8 x 256), so that the backward pass does not run the forward again.
     pub fn forward_encoded(&self, points: &[Vec3], keep: bool) -> (FieldOutput, Vec<f32>) {
-        let tape = self.run(points, self.encode(points), false);
+        let tape = self.run(points, self.encode(points), keep && self.keeps_layers());
         let mut out = FieldOutput {
             sigma: Vec::with_capacity(points.len()),
             rgb: Vec::with_capacity(points.len()),
@@ -269,12 +266,62 @@ impl Field {
             out.rgb
                 .push(Vec3::new(sigmoid(r[1]), sigmoid(r[2]), sigmoid(r[3])));
         }
-        let kept = if keep && self.grid.is_some() {
-            tape.enc
-        } else {
-            Vec::new()
+        let kept = match (keep, self.keeps_layers()) {
+            (false, _) => Vec::new(),
+            (true, true) => self.pack(&tape, points.len()),
+            (true, false) => tape.enc,
         };
         (out, kept)
+    }
+
+    /// Whether a forward pass asked to keep its activations keeps every layer's input, not
+    /// only the encoding: the MLP field, whose layers are most of its cost (a quarter of a
+    /// training step's multiply-adds would recompute them), where the hash-grid field's
+    /// encoding is most of its cost and its layers are cheap to recompute.
+    fn keeps_layers(&self) -> bool {
+        self.grid.is_none()
+    }
+
+    /// Floats a sample that [`Field::pack`] keeps: every layer's input, then the raw head.
+    fn packed_width(&self) -> usize {
+        self.layers.iter().map(|l| l.inputs).sum::<usize>() + 4
+    }
+
+    /// The tape's layer inputs and raw output, sample by sample (rows of `packed_width`), so
+    /// that a batch's rows split per ray and join again as the encoding's do.
+    fn pack(&self, tape: &Tape, n: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(n * self.packed_width());
+        for j in 0..n {
+            for (m, l) in tape.inputs.iter().zip(&self.layers) {
+                out.extend_from_slice(&m[j * l.inputs..(j + 1) * l.inputs]);
+            }
+            out.extend_from_slice(&tape.raw[j * 4..(j + 1) * 4]);
+        }
+        out
+    }
+
+    /// The tape that [`Field::pack`] packed, for `n` samples.
+    fn unpack(&self, packed: &[f32], n: usize) -> Tape {
+        let width = self.packed_width();
+        let mut inputs: Vec<Vec<f32>> = self
+            .layers
+            .iter()
+            .map(|l| Vec::with_capacity(n * l.inputs))
+            .collect();
+        let mut raw = Vec::with_capacity(n * 4);
+        for row in packed.chunks_exact(width) {
+            let mut at = 0;
+            for (m, l) in inputs.iter_mut().zip(&self.layers) {
+                m.extend_from_slice(&row[at..at + l.inputs]);
+                at += l.inputs;
+            }
+            raw.extend_from_slice(&row[at..at + 4]);
+        }
+        Tape {
+            enc: inputs[0].clone(),
+            inputs,
+            raw,
+        }
     }
 
     /// The gradient of a batch from `d_sigma` and `d_rgb` at `points` (recomputing the forward).
@@ -282,8 +329,8 @@ impl Field {
         self.backward_encoded(points, Vec::new(), d_sigma, d_rgb, Wanted::All)
     }
 
-    /// The backward pass from `enc`, the points' encoding as [`Field::forward_encoded`] kept
-    /// it (empty: recomputed); what it forms as `wanted` says (with [`Wanted::Points`], `dense`
+    /// The backward pass from `enc`, what [`Field::forward_encoded`] kept of the points'
+    /// forward pass (empty: recomputed; the same gradients, bit for bit); what it forms as `wanted` says (with [`Wanted::Points`], `dense`
     /// and `d_enc` come back empty: pose refinement against a frozen field needs none; with
     /// [`Wanted::Deferred`], a hash-grid field's `d_points`).
     pub fn backward_encoded(
@@ -295,13 +342,14 @@ impl Field {
         wanted: Wanted,
     ) -> BatchGrad {
         let params = wanted != Wanted::Points;
-        let enc = if enc.is_empty() {
-            self.encode(points)
-        } else {
-            enc
-        };
-        let tape = self.run(points, enc, true);
         let n = points.len();
+        let tape = if enc.is_empty() {
+            self.run(points, self.encode(points), true)
+        } else if self.keeps_layers() {
+            self.unpack(&enc, n)
+        } else {
+            self.run(points, enc, true)
+        };
         let mut d: Vec<f32> = Vec::with_capacity(4 * n);
         for ((r, ds), dc) in tape.raw.chunks_exact(4).zip(d_sigma).zip(d_rgb) {
             d.push(ds * self.density_grad(r[0]));
@@ -330,8 +378,14 @@ impl Field {
                         dh.extend_from_slice(&row[enc_width..]);
                     }
                     d = dh;
+                    let h: Vec<f32> = tape.inputs[i + 1]
+                        .chunks_exact(enc_width + w)
+                        .flat_map(|row| row[enc_width..].iter().copied())
+                        .collect();
+                    d = relu_backward(&h, &d);
+                } else {
+                    d = relu_backward(&tape.inputs[i + 1], &d);
                 }
-                d = relu_backward(&tape.pre[i], &d);
             }
             if params {
                 let g = self.layers[i].backward(&tape.inputs[i], &d);
@@ -587,6 +641,36 @@ mod tests {
     #[test]
     fn hashgrid_field_backward_matches_finite_differences() {
         check(FieldKind::Hashgrid);
+    }
+
+    #[test]
+    fn a_kept_forward_pass_gives_the_recomputed_gradients_bit_for_bit() {
+        // The paper's depth and skip at a small width, and the hash-grid field.
+        let mlp = FieldConfig {
+            hidden: 16,
+            ..FieldConfig::mlp()
+        };
+        for config in [mlp, small_hash_config()] {
+            let mut vals = test_values(21, 1 << 20).into_iter();
+            let f = Field::new(config, &mut || vals.next().unwrap_or(0.0) * 0.5 + 0.5);
+            let p = points(37);
+            let ws = test_values(22, p.len());
+            let wc: Vec<Vec3> = test_values(23, 3 * p.len())
+                .chunks_exact(3)
+                .map(Vec3::from_slice)
+                .collect();
+            let (out, kept) = f.forward_encoded(&p, true);
+            assert_eq!(out, f.forward(&p), "{:?}", config.kind);
+            assert!(!kept.is_empty(), "{:?}", config.kind);
+            for wanted in [Wanted::All, Wanted::Points, Wanted::Deferred] {
+                assert_eq!(
+                    f.backward_encoded(&p, kept.clone(), &ws, &wc, wanted),
+                    f.backward_encoded(&p, Vec::new(), &ws, &wc, wanted),
+                    "{:?} {wanted:?}",
+                    config.kind
+                );
+            }
+        }
     }
 
     #[test]

@@ -89,8 +89,9 @@ pub struct Pass {
     /// Per sample, whether its value is the coarse pass's (a fine pass through a shared
     /// field); empty when the pass evaluated every sample itself.
     pub reused: Vec<bool>,
-    /// The field's encoding of the samples that this pass evaluated, in order, when rendered
-    /// by [`render_for_backward`] (hashgrid); empty otherwise.
+    /// What the field kept of the forward pass at the samples that this pass evaluated, a row
+    /// a sample in order ([`Field::forward_encoded`]: the hash encoding, or the MLP's
+    /// activations), when rendered by [`render_for_backward`]; empty otherwise.
     pub enc: Vec<f32>,
 }
 
@@ -341,9 +342,10 @@ pub fn render(fields: Fields<'_>, rays: &[Ray], s: Sampling, seed: u64) -> Vec<R
     render_keeping(fields, rays, s, seed, false)
 }
 
-/// As [`render`], keeping each pass's hash encoding (`Pass::enc`), so that
-/// [`render_backward`] and [`render_ray_backward`] need not recompute it: for batches that
-/// a backward pass follows (128 bytes a sample at 16 levels).
+/// As [`render`], keeping what each pass's field keeps of its forward pass (`Pass::enc`), so
+/// that [`render_backward`] and [`render_ray_backward`] need not recompute it: for batches
+/// that a backward pass follows (128 bytes a sample for the hash grid at 16 levels; 8.7 kB
+/// for the paper's MLP, about 1.7 GB for a batch of 1024 rays at 64 + 128 samples).
 ///
 /// # Panics
 /// As [`render`].

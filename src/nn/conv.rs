@@ -9,6 +9,8 @@ use super::gemm::{Layout, gemm};
 const TILE_COLUMNS: usize = 2048;
 /// Fewest tiles a layer is split into (where it has as many output rows).
 const MIN_TILES: usize = 4;
+/// Fewest image rows a parallel task of [`Conv2d::by_phase`] copies.
+const ROWS_PER_TASK: usize = 64;
 
 /// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -100,12 +102,19 @@ impl Conv2d {
         if s == 1 || w == 0 {
             return std::borrow::Cow::Borrowed(x);
         }
-        let mut out = Vec::with_capacity(x.len());
-        for row in x.chunks_exact(w) {
-            for r in 0..s.min(w) {
-                out.extend(row[r..].iter().step_by(s));
-            }
-        }
+        let mut out = vec![0.0; x.len() - x.len() % w];
+        out.par_chunks_mut(w)
+            .zip(x.par_chunks_exact(w))
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(out, row)| {
+                let mut at = 0;
+                for r in 0..s.min(w) {
+                    for v in row[r..].iter().step_by(s) {
+                        out[at] = *v;
+                        at += 1;
+                    }
+                }
+            });
         std::borrow::Cow::Owned(out)
     }
 
@@ -174,13 +183,13 @@ impl Conv2d {
             })
             .collect();
         let mut y = vec![0.0; self.outputs * oh * ow];
-        for (rows, part) in parts {
-            let n = rows.len() * ow;
-            for (o, src) in part.chunks_exact(n).enumerate() {
-                let at = o * oh * ow + rows.start * ow;
-                y[at..at + n].copy_from_slice(src);
+        y.par_chunks_mut(oh * ow).enumerate().for_each(|(o, y)| {
+            for (rows, part) in &parts {
+                let n = rows.len() * ow;
+                let at = rows.start * ow;
+                y[at..at + n].copy_from_slice(&part[o * n..(o + 1) * n]);
             }
-        }
+        });
         y
     }
 
@@ -246,23 +255,32 @@ impl Conv2d {
                 (weight, first, dx)
             })
             .collect();
+        // The tiles' sums, in tile order for every element; the elements in parallel.
         let mut weight = vec![0.0; self.outputs * ckk];
+        weight
+            .par_chunks_mut(ckk)
+            .enumerate()
+            .for_each(|(o, weight)| {
+                for (dw, _, _) in &parts {
+                    let dw = &dw[o * ckk..(o + 1) * ckk];
+                    weight.iter_mut().zip(dw).for_each(|(a, b)| *a += b);
+                }
+            });
         let mut dx_all = vec![0.0; if input { self.inputs * h * w } else { 0 }];
-        for (dw, first, dx) in parts {
-            weight.iter_mut().zip(&dw).for_each(|(a, b)| *a += b);
-            if dx.is_empty() {
-                continue;
-            }
-            let span = dx.len() / (self.inputs * w).max(1);
-            for c in 0..self.inputs {
-                let src = &dx[c * span * w..(c + 1) * span * w];
-                let at = (c * h + first) * w;
-                dx_all[at..at + span * w]
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(a, b)| *a += b);
-            }
-        }
+        dx_all
+            .par_chunks_mut((h * w).max(1))
+            .enumerate()
+            .for_each(|(c, dx_c)| {
+                for (_, first, dx) in &parts {
+                    let span = dx.len() / (self.inputs * w).max(1);
+                    let src = &dx[c * span * w..(c + 1) * span * w];
+                    let at = first * w;
+                    dx_c[at..at + span * w]
+                        .iter_mut()
+                        .zip(src)
+                        .for_each(|(a, b)| *a += b);
+                }
+            });
         let bias = dy.chunks_exact(oh * ow).map(|c| c.iter().sum()).collect();
         Conv2dGrad {
             input: dx_all,

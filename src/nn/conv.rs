@@ -1,8 +1,15 @@
 //! Conv2d (stride 2, zero padding `(k - 1) / 2`, as the pose net's layers) by im2col + GEMM,
 //! and global average pooling, each with its backward pass. Tensors are one image, CHW.
+//!
+//! Layers with 16 or 32 outputs (the pose net's first two) run direct AVX2 kernels
+//! (`conv_avx2`) for the forward pass and the weight gradient where the CPU has them, unless
+//! `SANERF_SCALAR=1`: their im2col is many taps deep for few outputs, and copying it cost
+//! more than the products. The input gradient is always `col2im(W^T dy)`.
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use super::conv_avx2 as avx2;
 use super::gemm::{Layout, gemm};
 
 /// im2col columns per tile of output rows (see [`Conv2d::forward`]).
@@ -40,9 +47,44 @@ pub struct Conv2dGrad {
     pub bias: Vec<f32>,
 }
 
+/// How a layer reads its input: as im2col patches (from the [`Conv2d::by_phase`] copy), or
+/// zero-padded for the direct kernels.
+enum Input<'a> {
+    Patches(std::borrow::Cow<'a, [f32]>),
+    #[cfg(target_arch = "x86_64")]
+    Padded(avx2::Padded),
+}
+
 impl Conv2d {
     fn padding(&self) -> usize {
         (self.kernel - 1) / 2
+    }
+
+    /// Whether this layer runs the direct kernels here (see the module's notes).
+    fn direct(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return super::simd() && avx2::available() && avx2::supports(self.outputs);
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    /// The input as the chosen path reads it.
+    fn input<'a>(&self, x: &'a [f32], h: usize, w: usize, direct: bool) -> Input<'a> {
+        #[cfg(target_arch = "x86_64")]
+        if direct {
+            return Input::Padded(avx2::Padded::new(x, self.inputs, (h, w), self.kernel));
+        }
+        let _ = (h, direct); // read by the direct path alone
+        Input::Patches(self.by_phase(x, w))
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn shape(&self, ow: usize) -> avx2::Shape {
+        avx2::Shape {
+            outputs: self.outputs,
+            stride: self.stride,
+            ow,
+        }
     }
 
     /// Output height and width for an input of `h` x `w`.
@@ -151,17 +193,38 @@ impl Conv2d {
     }
 
     /// The convolution of the `inputs x h x w` image `x`: `outputs x oh x ow`. Tiles of
-    /// output rows run in parallel, each an im2col + GEMM.
+    /// output rows run in parallel, each an im2col + GEMM or a direct kernel.
     pub fn forward(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        self.forward_as(x, h, w, self.direct())
+    }
+
+    fn forward_as(&self, x: &[f32], h: usize, w: usize, direct: bool) -> Vec<f32> {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
-        let xs = self.by_phase(x, w);
+        let input = self.input(x, h, w, direct);
+        #[cfg(target_arch = "x86_64")]
+        let grouped = direct.then(|| avx2::grouped(&self.weight, self.outputs));
         let parts: Vec<(std::ops::Range<usize>, Vec<f32>)> = self
             .tiles(h, w)
             .into_par_iter()
             .map(|rows| {
                 let n = rows.len() * ow;
-                let cols = self.im2col(&xs, h, w, rows.clone());
+                let xs = match &input {
+                    Input::Patches(xs) => xs,
+                    #[cfg(target_arch = "x86_64")]
+                    Input::Padded(padded) => {
+                        let wt = grouped.as_deref().unwrap_or_default();
+                        let y = avx2::forward_rows(
+                            &self.shape(ow),
+                            padded,
+                            wt,
+                            &self.bias,
+                            rows.clone(),
+                        );
+                        return (rows, y);
+                    }
+                };
+                let cols = self.im2col(xs, h, w, rows.clone());
                 let mut y: Vec<f32> = self
                     .bias
                     .iter()
@@ -198,35 +261,58 @@ impl Conv2d {
     /// `dx` are summed in tile order. With `input` false, `dx` is not formed (left empty):
     /// a first layer's input is data.
     pub fn backward(&self, x: &[f32], h: usize, w: usize, dy: &[f32], input: bool) -> Conv2dGrad {
+        self.backward_as(x, (h, w), dy, input, self.direct())
+    }
+
+    fn backward_as(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        dy: &[f32],
+        input: bool,
+        direct: bool,
+    ) -> Conv2dGrad {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
         let (k, p, s) = (self.kernel, self.padding(), self.stride);
+        let source = self.input(x, h, w, direct);
         // Per tile: its dW, the first input row it reaches, and dx over the rows it reaches.
-        let xs = self.by_phase(x, w);
         let parts: Vec<(Vec<f32>, usize, Vec<f32>)> = self
             .tiles(h, w)
             .into_par_iter()
             .map(|rows| {
                 let n = rows.len() * ow;
-                let cols = self.im2col(&xs, h, w, rows.clone());
                 let mut dy_t = Vec::with_capacity(self.outputs * n);
                 for o in 0..self.outputs {
                     let at = o * oh * ow + rows.start * ow;
                     dy_t.extend_from_slice(&dy[at..at + n]);
                 }
-                let mut weight = vec![0.0; self.outputs * ckk];
-                gemm(
-                    &dy_t,
-                    Layout::Normal,
-                    &cols,
-                    Layout::Transposed,
-                    self.outputs,
-                    n,
-                    ckk,
-                    1.0,
-                    0.0,
-                    &mut weight,
-                );
+                let weight = match &source {
+                    Input::Patches(xs) => {
+                        let cols = self.im2col(xs, h, w, rows.clone());
+                        let mut weight = vec![0.0; self.outputs * ckk];
+                        gemm(
+                            &dy_t,
+                            Layout::Normal,
+                            &cols,
+                            Layout::Transposed,
+                            self.outputs,
+                            n,
+                            ckk,
+                            1.0,
+                            0.0,
+                            &mut weight,
+                        );
+                        weight
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    Input::Padded(padded) => {
+                        let by_pixel: Vec<f32> = (0..n)
+                            .flat_map(|i| dy_t.iter().skip(i).step_by(n).copied())
+                            .collect();
+                        avx2::weight_grad_rows(&self.shape(ow), padded, &by_pixel, rows.clone())
+                    }
+                };
                 if !input {
                     return (weight, 0, Vec::new());
                 }
@@ -487,6 +573,74 @@ mod tests {
                 "k {k}: threads change the result"
             );
         }
+    }
+
+    /// The direct kernels against the im2col + GEMM path and the definition, for both output
+    /// counts they serve and every kernel size, on sizes that leave partial pixel and tap
+    /// blocks; and the same bits in a 1-thread and a 2-thread pool.
+    #[test]
+    fn the_direct_kernels_match_the_gemm_path() {
+        if !c_direct_available() {
+            eprintln!("this CPU has no AVX2 and FMA: the direct kernels are not run here");
+            return;
+        }
+        let (h, w) = (23, 2 * TILE_COLUMNS / 9 + 13);
+        for (inputs, outputs, k) in [(9, 16, 7), (16, 32, 5), (3, 16, 3), (2, 32, 7)] {
+            let c = Conv2d {
+                inputs,
+                outputs,
+                kernel: k,
+                stride: 2,
+                weight: values(8, outputs * inputs * k * k),
+                bias: values(9, outputs),
+            };
+            assert!(c.direct(), "{outputs} outputs run the direct kernels");
+            let x = values(10, inputs * h * w);
+            let (oh, ow) = c.output_size(h, w);
+            let dy = values(11, outputs * oh * ow);
+            let (got, gemm) = (c.forward_as(&x, h, w, true), c.forward_as(&x, h, w, false));
+            let want = direct(&c, &x, h, w);
+            for (i, ((a, b), d)) in got.iter().zip(&gemm).zip(&want).enumerate() {
+                // Sums of up to 441 products of values in [-1, 1], in other orders.
+                assert!(
+                    (a - d).abs() < 1e-4 && (a - b).abs() < 1e-4,
+                    "{inputs}x{outputs} k{k} [{i}]: direct {a}, gemm {b}, definition {d}"
+                );
+            }
+            let (got, gemm) = (
+                c.backward_as(&x, (h, w), &dy, true, true),
+                c.backward_as(&x, (h, w), &dy, true, false),
+            );
+            // Sums over up to 2500 pixels: relative to the largest gradient.
+            let scale = gemm.weight.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            for (i, (a, b)) in got.weight.iter().zip(&gemm.weight).enumerate() {
+                assert!(
+                    (a - b).abs() < 1e-5 * scale,
+                    "{inputs}x{outputs} k{k} dW[{i}]: direct {a}, gemm {b}"
+                );
+            }
+            assert_eq!(got.input, gemm.input, "dx is the same product either way");
+            assert_eq!(got.bias, gemm.bias);
+            let pool = |n: usize| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .unwrap()
+                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, false)))
+            };
+            let (one, two) = (pool(1), pool(2));
+            assert!(
+                one.0 == two.0 && one.1 == two.1,
+                "{inputs}x{outputs} k{k}: threads change the result"
+            );
+        }
+    }
+
+    fn c_direct_available() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return crate::nn::simd() && avx2::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        false
     }
 
     #[test]

@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 
 #[cfg(target_arch = "x86_64")]
 use super::hash_avx2 as avx2;
+use super::simd;
 
 /// Where there are no SIMD kernels, the scalar ones run.
 #[cfg(not(target_arch = "x86_64"))]
@@ -149,13 +150,6 @@ fn mask_outside(points: &[Vec3], d: &mut [Vec3]) {
         let inside = |v: f32| if (0.0..=1.0).contains(&v) { 1.0 } else { 0.0 };
         *d *= Vec3::new(inside(p.x), inside(p.y), inside(p.z));
     }
-}
-
-/// Whether the level kernels run as SIMD: where the CPU has them (see [`super::hash_avx2`]),
-/// unless `SANERF_SCALAR` is set to `1` (read once).
-fn simd() -> bool {
-    static SCALAR: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    !*SCALAR.get_or_init(|| std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1"))
 }
 
 /// One level of a grid as the SIMD kernels see it.

@@ -3,7 +3,8 @@
 //! - [`gemm`]: row-major sgemm with either operand transposed.
 //! - [`layers`]: dense, ReLU, softplus, sigmoid and positional encoding, each with a
 //!   hand-written backward pass checked against finite differences.
-//! - [`conv`]: Conv2d (im2col + GEMM) and global average pooling, with backward passes.
+//! - [`conv`]: Conv2d (im2col + GEMM, or direct AVX2 kernels for the layers with 16 or 32
+//!   outputs, `conv_avx2`) and global average pooling, with backward passes.
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
 //! - [`hash_grid`]: instant-ngp's multiresolution hash encoding, forward and backward; its
@@ -18,6 +19,8 @@
 
 pub mod adam;
 pub mod conv;
+#[cfg(target_arch = "x86_64")]
+mod conv_avx2;
 pub mod field;
 pub mod gemm;
 #[cfg(target_arch = "x86_64")]
@@ -25,6 +28,13 @@ mod hash_avx2;
 pub mod hash_grid;
 pub mod layers;
 pub mod pose_net;
+
+/// Whether the kernels that have SIMD versions run them, where the CPU has them (see
+/// `hash_avx2` and `conv_avx2`): unless `SANERF_SCALAR` is set to `1` (read once).
+pub(crate) fn simd() -> bool {
+    static SCALAR: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    !*SCALAR.get_or_init(|| std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1"))
+}
 
 /// Deterministic values in [-1, 1) for the tests of this module's kernels.
 #[cfg(test)]

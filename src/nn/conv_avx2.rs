@@ -1,0 +1,305 @@
+//! Direct AVX2 + FMA convolution kernels for layers with few output channels
+//! ([`super::conv`]), where im2col + GEMM spends its time copying patches: the pose net's
+//! first layer (9 channels, 7x7) has an im2col of 441 x 47 628 floats for 16 outputs.
+//!
+//! Outputs are taken 16 channels at a time (two vectors, whose weights for a 7x7 kernel on 9
+//! channels, 28 KB, stay in L1), and register-blocked over pixels (forward) or taps (weight
+//! gradient), so that each load feeds several fused multiply-adds. The input is
+//! read from a zero-padded copy, so no tap is bounds-tested. The sums run in another order
+//! than the GEMM's, with fused multiply-adds: results agree with the scalar path to rounding
+//! (the tests in `conv` state the tolerance), not bit for bit. Within a kernel the order is
+//! fixed by the shape, so the thread count changes no result.
+#![expect(
+    unsafe_code,
+    reason = "SIMD intrinsics, and unchecked reads of the padded input"
+)]
+
+use std::arch::x86_64::{
+    __m256, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+};
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+/// Lanes: output channels per vector.
+const LANES: usize = 8;
+/// Vectors of output channels a kernel computes at once.
+const V: usize = 2;
+/// Output channels a kernel computes at once.
+const GROUP: usize = V * LANES;
+/// Pixels a forward block computes at once (`V * PIXELS` accumulators).
+const PIXELS: usize = 6;
+/// The most outputs a layer may have for these kernels (each group reads the whole input).
+const MAX_OUTPUTS: usize = 32;
+/// Taps a weight-gradient block computes at once (`V * TAPS` accumulators).
+const TAPS: usize = 6;
+
+/// Whether this CPU runs these kernels (AVX2 and FMA; checked once, then cached by `std`).
+pub(crate) fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// Whether a layer with `outputs` channels has kernels here.
+pub(crate) fn supports(outputs: usize) -> bool {
+    outputs > 0 && outputs.is_multiple_of(GROUP) && outputs <= MAX_OUTPUTS
+}
+
+/// Weights `outputs x taps` (OIHW) as the forward kernel reads them: per group of
+/// [`GROUP`] outputs, `taps x GROUP`, so that one tap's outputs are contiguous vectors.
+pub(crate) fn grouped(weight: &[f32], outputs: usize) -> Vec<f32> {
+    let taps = weight.len() / outputs.max(1);
+    (0..outputs / GROUP)
+        .flat_map(|g| (0..taps).flat_map(move |t| (0..GROUP).map(move |o| (g * GROUP + o, t))))
+        .map(|(o, t)| weight[o * taps + t])
+        .collect()
+}
+
+/// A convolution's geometry over a padded input.
+pub(crate) struct Shape {
+    /// Output channels.
+    pub outputs: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Output width.
+    pub ow: usize,
+}
+
+/// An image zero-padded by `p` on every side: `channels x ph x pw`, `ph = h + 2p`,
+/// `pw = w + 2p`, and each tap's offset within it.
+pub(crate) struct Padded {
+    data: Vec<f32>,
+    pw: usize,
+    /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`.
+    taps: Vec<usize>,
+}
+
+impl Padded {
+    /// The `channels x h x w` image `x`, padded for a `k x k` kernel with padding `p`.
+    pub(crate) fn new(x: &[f32], channels: usize, (h, w): (usize, usize), k: usize) -> Self {
+        let p = (k - 1) / 2;
+        let (ph, pw) = (h + 2 * p, w + 2 * p);
+        let mut data = vec![0.0; channels * ph * pw];
+        data.par_chunks_mut(pw)
+            .enumerate()
+            .with_min_len(64)
+            .for_each(|(r, row)| {
+                let (c, y) = (r / ph, r % ph);
+                if let Some(y) = y.checked_sub(p).filter(|y| *y < h) {
+                    let src = &x[(c * h + y) * w..][..w];
+                    row[p..p + w].copy_from_slice(src);
+                }
+            });
+        let taps = (0..channels)
+            .flat_map(|c| (0..k).flat_map(move |ky| (0..k).map(move |kx| (c, ky, kx))))
+            .map(|(c, ky, kx)| c * ph * pw + ky * pw + kx)
+            .collect();
+        Self { data, pw, taps }
+    }
+
+    /// Where output pixel `(oy, ox)`'s window starts.
+    fn base(&self, s: &Shape, oy: usize, ox: usize) -> usize {
+        oy * s.stride * self.pw + ox * s.stride
+    }
+
+    /// Asserts that every tap of every output pixel of `rows` lies inside the image: the
+    /// kernels then read it unchecked.
+    fn check(&self, s: &Shape, rows: &Range<usize>) {
+        if rows.is_empty() || s.ow == 0 {
+            return;
+        }
+        let last = self.base(s, rows.end - 1, s.ow - 1) + self.taps.iter().max().unwrap_or(&0);
+        assert!(last < self.data.len(), "the padded input is too small");
+    }
+}
+
+/// A vector's lanes.
+#[target_feature(enable = "avx2")]
+fn lanes(v: __m256) -> [f32; LANES] {
+    let mut out = [0.0; LANES];
+    // SAFETY: `out` is 8 f32s, the 32 bytes that an unaligned store writes.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+    out
+}
+
+/// The output rows `rows` of the convolution, channel-major (`outputs x rows * ow`), from
+/// the weights as [`grouped`] orders them and `bias`.
+pub(crate) fn forward_rows(
+    s: &Shape,
+    x: &Padded,
+    wt: &[f32],
+    bias: &[f32],
+    rows: Range<usize>,
+) -> Vec<f32> {
+    assert!(
+        available() && supports(s.outputs),
+        "no kernel for this layer"
+    );
+    assert_eq!(
+        wt.len(),
+        x.taps.len() * s.outputs,
+        "weights and taps differ"
+    );
+    assert_eq!(bias.len(), s.outputs, "one bias an output");
+    x.check(s, &rows);
+    let mut y = vec![0.0; s.outputs * rows.len() * s.ow];
+    // SAFETY: the CPU has AVX2 and FMA (asserted above).
+    unsafe { forward_kernel(s, x, wt, bias, rows, &mut y) };
+    y
+}
+
+/// [`forward_rows`], one group of outputs at a time, [`PIXELS`] pixels a block (then one at a
+/// time).
+#[target_feature(enable = "avx2,fma")]
+fn forward_kernel(
+    s: &Shape,
+    x: &Padded,
+    wt: &[f32],
+    bias: &[f32],
+    rows: Range<usize>,
+    y: &mut [f32],
+) {
+    let n = rows.len() * s.ow;
+    let groups = wt
+        .chunks_exact(x.taps.len() * GROUP)
+        .zip(bias.chunks_exact(GROUP));
+    for (g, (wt, bias)) in groups.enumerate() {
+        // SAFETY: `bias` holds `GROUP` floats.
+        let b: [__m256; V] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(bias.as_ptr().add(v * LANES)) });
+        let mut store = |acc: &[[__m256; V]], at: usize| {
+            for (j, a) in acc.iter().enumerate() {
+                for (v, a) in a.iter().enumerate() {
+                    for (l, value) in lanes(*a).into_iter().enumerate() {
+                        y[(g * GROUP + v * LANES + l) * n + at + j] = value;
+                    }
+                }
+            }
+        };
+        for (t, oy) in rows.clone().enumerate() {
+            let mut ox = 0;
+            while ox + PIXELS <= s.ow {
+                let acc = pixels::<PIXELS>(x, wt, b, x.base(s, oy, ox), s.stride);
+                store(&acc, t * s.ow + ox);
+                ox += PIXELS;
+            }
+            for ox in ox..s.ow {
+                let acc = pixels::<1>(x, wt, b, x.base(s, oy, ox), s.stride);
+                store(&acc, t * s.ow + ox);
+            }
+        }
+    }
+}
+
+/// `P` output pixels, `stride` apart from the window at `base`: every tap's [`V`] weight
+/// vectors (rows of `wt`) times each pixel's input, onto `bias`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn pixels<const P: usize>(
+    x: &Padded,
+    wt: &[f32],
+    bias: [__m256; V],
+    base: usize,
+    stride: usize,
+) -> [[__m256; V]; P] {
+    let mut acc = [bias; P];
+    let data = x.data.as_ptr();
+    for (w, off) in wt.chunks_exact(GROUP).zip(&x.taps) {
+        // SAFETY: each chunk holds `GROUP` floats.
+        let w: [__m256; V] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(w.as_ptr().add(v * LANES)) });
+        for (j, acc) in acc.iter_mut().enumerate() {
+            // SAFETY: `Padded::check` bounds the last pixel's last tap by the data's length.
+            let xv = _mm256_set1_ps(unsafe { *data.add(base + j * stride + off) });
+            for (a, w) in acc.iter_mut().zip(&w) {
+                *a = _mm256_fmadd_ps(xv, *w, *a);
+            }
+        }
+    }
+    acc
+}
+
+/// The weight gradient from the output rows `rows`: `outputs x taps` (OIHW),
+/// `sum over pixels of dy * input`, where `dy` is those rows' output gradient pixel-major
+/// (`rows * ow x outputs`).
+pub(crate) fn weight_grad_rows(s: &Shape, x: &Padded, dy: &[f32], rows: Range<usize>) -> Vec<f32> {
+    assert!(
+        available() && supports(s.outputs),
+        "no kernel for this layer"
+    );
+    assert_eq!(
+        dy.len(),
+        rows.len() * s.ow * s.outputs,
+        "dy is not the rows'"
+    );
+    x.check(s, &rows);
+    let mut dw = vec![0.0; s.outputs * x.taps.len()];
+    // SAFETY: the CPU has AVX2 and FMA (asserted above).
+    unsafe { weight_grad_kernel(s, x, dy, rows, &mut dw) };
+    dw
+}
+
+/// [`weight_grad_rows`], one group of outputs at a time, [`TAPS`] taps a block (then one at a
+/// time).
+#[target_feature(enable = "avx2,fma")]
+fn weight_grad_kernel(s: &Shape, x: &Padded, dy: &[f32], rows: Range<usize>, dw: &mut [f32]) {
+    let taps = x.taps.len();
+    let bases: Vec<usize> = rows
+        .flat_map(|oy| (0..s.ow).map(move |ox| (oy, ox)))
+        .map(|(oy, ox)| x.base(s, oy, ox))
+        .collect();
+    for g in 0..s.outputs / GROUP {
+        let mut store = |acc: &[[__m256; V]], first: usize| {
+            for (t, a) in acc.iter().enumerate() {
+                for (v, a) in a.iter().enumerate() {
+                    for (l, value) in lanes(*a).into_iter().enumerate() {
+                        dw[(g * GROUP + v * LANES + l) * taps + first + t] = value;
+                    }
+                }
+            }
+        };
+        let group = (s.outputs, g * GROUP);
+        let mut first = 0;
+        while first + TAPS <= taps {
+            let acc = tap_block::<TAPS>(x, &x.taps[first..first + TAPS], dy, group, &bases);
+            store(&acc, first);
+            first += TAPS;
+        }
+        for first in first..taps {
+            store(
+                &tap_block::<1>(x, &x.taps[first..=first], dy, group, &bases),
+                first,
+            );
+        }
+    }
+}
+
+/// The gradients of `T` taps' weights, for the [`GROUP`] outputs from `group.1` of the
+/// `group.0`: over the pixels whose windows start at `bases`, their output gradient (rows of
+/// `dy`) times the tap's input.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn tap_block<const T: usize>(
+    x: &Padded,
+    offsets: &[usize],
+    dy: &[f32],
+    (outputs, first): (usize, usize),
+    bases: &[usize],
+) -> [[__m256; V]; T] {
+    let mut acc = [[_mm256_setzero_ps(); V]; T];
+    let data = x.data.as_ptr();
+    let offsets: [usize; T] = std::array::from_fn(|t| offsets[t]);
+    for (g, base) in dy.chunks_exact(outputs).zip(bases) {
+        let g = &g[first..first + GROUP];
+        // SAFETY: `g` holds `GROUP` floats.
+        let g: [__m256; V] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(g.as_ptr().add(v * LANES)) });
+        for (acc, off) in acc.iter_mut().zip(offsets) {
+            // SAFETY: `Padded::check` bounds every pixel's every tap by the data's length.
+            let xv = _mm256_set1_ps(unsafe { *data.add(base + off) });
+            for (a, g) in acc.iter_mut().zip(&g) {
+                *a = _mm256_fmadd_ps(xv, *g, *a);
+            }
+        }
+    }
+    acc
+}

@@ -2,9 +2,10 @@
 //! and global average pooling, each with its backward pass. Tensors are one image, CHW.
 //!
 //! Layers with 16 or 32 outputs (the pose net's first two) run direct AVX2 kernels
-//! (`conv_avx2`) for the forward pass and the weight gradient where the CPU has them, unless
-//! `SANERF_SCALAR=1`: their im2col is many taps deep for few outputs, and copying it cost
-//! more than the products. The input gradient is always `col2im(W^T dy)`.
+//! (`conv_avx2`) where the CPU has them, unless `SANERF_SCALAR=1`: their im2col is many taps
+//! deep for few outputs, and copying it cost more than the products. The input gradient of
+//! such a layer is direct too where its inputs are 16 or 32 (the second layer's), and
+//! `col2im(W^T dy)` otherwise. Direct kernels on the deeper layers were slower or no faster.
 
 use rayon::prelude::*;
 
@@ -276,6 +277,20 @@ impl Conv2d {
         let ckk = self.inputs * self.kernel * self.kernel;
         let (k, p, s) = (self.kernel, self.padding(), self.stride);
         let source = self.input(x, h, w, direct);
+        #[cfg(target_arch = "x86_64")]
+        let transposed =
+            (input && direct && avx2::supports_input_grad(self.inputs, s)).then(|| {
+                let t = avx2::Transposed {
+                    inputs: self.inputs,
+                    outputs: self.outputs,
+                    kernel: k,
+                    stride: s,
+                    hw: (h, w),
+                    ow,
+                };
+                let wd = avx2::by_input(&self.weight, &t);
+                (t, wd)
+            });
         // Per tile: its dW, the first input row it reaches, and dx over the rows it reaches.
         let parts: Vec<(Vec<f32>, usize, Vec<f32>)> = self
             .tiles(h, w)
@@ -307,14 +322,22 @@ impl Conv2d {
                     }
                     #[cfg(target_arch = "x86_64")]
                     Input::Padded(padded) => {
-                        let by_pixel: Vec<f32> = (0..n)
-                            .flat_map(|i| dy_t.iter().skip(i).step_by(n).copied())
-                            .collect();
+                        let mut by_pixel = vec![0.0; n * self.outputs];
+                        for (o, row) in dy_t.chunks_exact(n.max(1)).enumerate() {
+                            for (i, v) in row.iter().enumerate() {
+                                by_pixel[i * self.outputs + o] = *v;
+                            }
+                        }
                         avx2::weight_grad_rows(&self.shape(ow), padded, &by_pixel, rows.clone())
                     }
                 };
                 if !input {
                     return (weight, 0, Vec::new());
+                }
+                #[cfg(target_arch = "x86_64")]
+                if let Some((t, wd)) = &transposed {
+                    let (first, dx) = avx2::input_grad_rows(t, wd, &dy_t, rows.clone());
+                    return (weight, first, dx);
                 }
                 let mut dcols = vec![0.0; ckk * n];
                 gemm(
@@ -585,7 +608,8 @@ mod tests {
             return;
         }
         let (h, w) = (23, 2 * TILE_COLUMNS / 9 + 13);
-        for (inputs, outputs, k) in [(9, 16, 7), (16, 32, 5), (3, 16, 3), (2, 32, 7)] {
+        let layers = [(9, 16, 7), (16, 32, 5), (3, 16, 3), (2, 32, 7), (32, 16, 3)];
+        for (inputs, outputs, k) in layers {
             let c = Conv2d {
                 inputs,
                 outputs,
@@ -619,14 +643,24 @@ mod tests {
                     "{inputs}x{outputs} k{k} dW[{i}]: direct {a}, gemm {b}"
                 );
             }
-            assert_eq!(got.input, gemm.input, "dx is the same product either way");
+            let scale = gemm.input.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            for (i, (a, b)) in got.input.iter().zip(&gemm.input).enumerate() {
+                assert!(
+                    (a - b).abs() < 1e-5 * scale,
+                    "{inputs}x{outputs} k{k} dx[{i}]: direct {a}, gemm {b}"
+                );
+            }
             assert_eq!(got.bias, gemm.bias);
+            // And the direct path against central differences, at the corners and inside.
+            let xs = [0, w - 1, 5 * w + 7, (h - 1) * w + w / 2, x.len() - 1];
+            let ws = [0, c.weight.len() / 2, c.weight.len() - 1];
+            check_gradients(&c, &x, (h, w), &dy, &xs, &ws, 1e-1, 2e-2);
             let pool = |n: usize| {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(n)
                     .build()
                     .unwrap()
-                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, false)))
+                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, true)))
             };
             let (one, two) = (pool(1), pool(2));
             assert!(

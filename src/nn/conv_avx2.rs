@@ -303,3 +303,159 @@ fn tap_block<const T: usize>(
     }
     acc
 }
+
+/// Whether a layer with `inputs` input channels and stride `stride` has an input-gradient
+/// kernel here ([`input_grad_rows`]).
+pub(crate) fn supports_input_grad(inputs: usize, stride: usize) -> bool {
+    inputs > 0 && inputs.is_multiple_of(GROUP) && inputs <= MAX_OUTPUTS && stride > 0
+}
+
+/// A layer's geometry for the input gradient.
+pub(crate) struct Transposed {
+    /// Input channels.
+    pub inputs: usize,
+    /// Output channels.
+    pub outputs: usize,
+    /// Kernel size (odd).
+    pub kernel: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Input height and width.
+    pub hw: (usize, usize),
+    /// Output width.
+    pub ow: usize,
+}
+
+/// Weights `outputs x inputs x k x k` (OIHW) as the input-gradient kernel reads them: per
+/// group of [`GROUP`] inputs, per tap `(ky, kx)`, per output, the group's inputs contiguous.
+pub(crate) fn by_input(weight: &[f32], t: &Transposed) -> Vec<f32> {
+    let kk = t.kernel * t.kernel;
+    (0..t.inputs / GROUP)
+        .flat_map(|g| (0..kk).flat_map(move |tap| (0..t.outputs).map(move |o| (g, tap, o))))
+        .flat_map(|(g, tap, o)| (0..GROUP).map(move |c| (o * t.inputs + g * GROUP + c) * kk + tap))
+        .map(|i| weight[i])
+        .collect()
+}
+
+/// The input gradient reached from the output rows `rows`, `sum over outputs and taps of
+/// W * dy` scattered back: the first input row reached, and `inputs x span x w` over the
+/// rows reached. `dy` is those rows' output gradient channel-major (`outputs x rows * ow`),
+/// `wd` the weights as [`by_input`] orders them.
+pub(crate) fn input_grad_rows(
+    t: &Transposed,
+    wd: &[f32],
+    dy: &[f32],
+    rows: Range<usize>,
+) -> (usize, Vec<f32>) {
+    assert!(
+        available() && supports_input_grad(t.inputs, t.stride),
+        "no kernel for this layer"
+    );
+    assert_eq!(
+        wd.len(),
+        t.outputs * t.inputs * t.kernel * t.kernel,
+        "weights"
+    );
+    assert_eq!(
+        dy.len(),
+        t.outputs * rows.len() * t.ow,
+        "dy is not the rows'"
+    );
+    let ((h, w), k, s) = (t.hw, t.kernel, t.stride);
+    let p = (k - 1) / 2;
+    if rows.is_empty() || t.ow == 0 {
+        return (0, Vec::new());
+    }
+    // The rows reached, zero-padded: padded rows `rows.start * s ..`, each `pw` pixels of
+    // `GROUP` channels, one such image a group.
+    let (r0, span_p, pw) = (rows.start * s, (rows.len() - 1) * s + k, w + 2 * p);
+    assert!(
+        (t.ow - 1) * s + k <= pw,
+        "the rows' windows leave the padded image"
+    );
+    let mut padded = vec![0.0; t.inputs * span_p * pw];
+    // SAFETY: the CPU has AVX2 and FMA (asserted above).
+    unsafe { input_grad_kernel(t, wd, dy, rows.len(), (span_p, pw), &mut padded) };
+    let first = r0.saturating_sub(p);
+    let last = (r0 + span_p - p).min(h);
+    let span = last - first;
+    let mut dx = vec![0.0; t.inputs * span * w];
+    dx.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        let (c, iy) = (r / span, first + r % span);
+        let (g, l) = (c / GROUP, c % GROUP);
+        let src = &padded[(g * span_p + iy + p - r0) * pw * GROUP..][..pw * GROUP];
+        for (ix, d) in row.iter_mut().enumerate() {
+            *d = src[(ix + p) * GROUP + l];
+        }
+    });
+    (first, dx)
+}
+
+/// [`input_grad_rows`]' sums into the padded rows (`span_p x pw` pixels of [`GROUP`]
+/// channels a group), one group of inputs at a time, [`PIXELS`] output pixels a block.
+#[target_feature(enable = "avx2,fma")]
+fn input_grad_kernel(
+    t: &Transposed,
+    wd: &[f32],
+    dy: &[f32],
+    rows: usize,
+    (span_p, pw): (usize, usize),
+    padded: &mut [f32],
+) {
+    let (k, s, ow) = (t.kernel, t.stride, t.ow);
+    let n = rows * ow;
+    let per_tap = t.outputs * GROUP;
+    let groups = wd
+        .chunks_exact(k * k * per_tap)
+        .zip(padded.chunks_exact_mut(span_p * pw * GROUP));
+    for (wd, out) in groups {
+        let mut add = |acc: &[[__m256; V]], (row, col): (usize, usize)| {
+            for (j, a) in acc.iter().enumerate() {
+                let at = (row * pw + col + j * s) * GROUP;
+                for (v, a) in a.iter().enumerate() {
+                    let d = &mut out[at + v * LANES..][..LANES];
+                    for (d, value) in d.iter_mut().zip(lanes(*a)) {
+                        *d += value;
+                    }
+                }
+            }
+        };
+        for r in 0..rows {
+            let mut ox = 0;
+            while ox < ow {
+                let block = if ox + PIXELS <= ow { PIXELS } else { 1 };
+                for (tap, w) in wd.chunks_exact(per_tap).enumerate() {
+                    let (ky, kx) = (tap / k, tap % k);
+                    let at = (r * s + ky, ox * s + kx);
+                    if block == PIXELS {
+                        add(&outputs_sum::<PIXELS>(w, dy, n, r * ow + ox), at);
+                    } else {
+                        add(&outputs_sum::<1>(w, dy, n, r * ow + ox), at);
+                    }
+                }
+                ox += block;
+            }
+        }
+    }
+}
+
+/// For `P` consecutive output pixels from `at` (of `n` a channel in `dy`), one tap's
+/// `sum over outputs of dy * W` for a group of [`GROUP`] inputs (`w`: per output, the group).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn outputs_sum<const P: usize>(w: &[f32], dy: &[f32], n: usize, at: usize) -> [[__m256; V]; P] {
+    let mut acc = [[_mm256_setzero_ps(); V]; P];
+    for (o, w) in w.chunks_exact(GROUP).enumerate() {
+        // SAFETY: each chunk holds `GROUP` floats.
+        let w: [__m256; V] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(w.as_ptr().add(v * LANES)) });
+        let g = &dy[o * n + at..][..P];
+        for (acc, g) in acc.iter_mut().zip(g) {
+            let gv = _mm256_set1_ps(*g);
+            for (a, w) in acc.iter_mut().zip(&w) {
+                *a = _mm256_fmadd_ps(gv, *w, *a);
+            }
+        }
+    }
+    acc
+}

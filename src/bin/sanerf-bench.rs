@@ -8,7 +8,8 @@
 //!   loss MSE(coarse) + MSE(fine) + beta L_3D over ray triplets, backward to the fields and
 //!   the poses, one Adam step. `--render` also times render-only passes.
 //! - `pose-net`: the pose net's forward and a training step (forward, backward, Adam) on a
-//!   triplet stack of 9 x H x W.
+//!   triplet stack of 9 x H x W; `--layers` also times each convolution alone, and
+//!   `SANERF_SCALAR=1` runs every layer as im2col + GEMM instead of the direct kernels.
 //! - `hash-grid`: the hash encoding's kernels alone, forward and fused backward, on points
 //!   along rays; `SANERF_SCALAR=1` runs the scalar kernels instead of the SIMD ones.
 
@@ -87,6 +88,9 @@ enum Bench {
         /// Input width.
         #[arg(long, default_value_t = 504)]
         width: usize,
+        /// Also time each convolution alone, forward and backward (`layers` in the output).
+        #[arg(long)]
+        layers: bool,
     },
     /// The hash encoding's forward and fused backward (point and table gradients), one thread.
     HashGrid {
@@ -367,6 +371,7 @@ fn bench_pose_net(
     reps: usize,
     height: usize,
     width: usize,
+    layers: bool,
 ) -> Result<serde_json::Value, String> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -414,13 +419,61 @@ fn bench_pose_net(
         .iter()
         .map(|l| l.weight.len() + l.bias.len())
         .sum();
-    Ok(serde_json::json!({
+    let mut out = serde_json::json!({
         "threads": threads,
         "input": [1, 9, height, width],
         "params": params,
         "forward": forward,
         "train_step": train,
-    }))
+    });
+    if layers {
+        out["layers"] = pool.install(|| pose_net_layers(&net, x, (height, width), reps));
+    }
+    Ok(out)
+}
+
+/// Each convolution of `net` alone on the activations of a forward pass from `x`: median wall
+/// milliseconds of its forward pass and of its backward pass (with the input gradient but for
+/// the first layer's), and the forward's GFLOP/s.
+fn pose_net_layers(
+    net: &PoseNet,
+    mut x: Vec<f32>,
+    (mut h, mut w): (usize, usize),
+    reps: usize,
+) -> serde_json::Value {
+    let mut rows = Vec::new();
+    for (i, layer) in net.layers.iter().enumerate() {
+        let (oh, ow) = layer.output_size(h, w);
+        let dy: Vec<f32> = (0..layer.outputs * oh * ow)
+            .map(|j| (j % 7) as f32 * 0.1 - 0.3)
+            .collect();
+        let (mut fs, mut bs) = (Vec::new(), Vec::new());
+        let mut y = Vec::new();
+        for rep in 0..=reps {
+            let t0 = Instant::now();
+            y = layer.forward(&x, h, w);
+            let t1 = Instant::now();
+            std::hint::black_box(layer.backward(&x, h, w, &dy, i > 0));
+            if rep > 0 {
+                fs.push((t1 - t0).as_secs_f64());
+                bs.push(t1.elapsed().as_secs_f64());
+            }
+        }
+        let flop = 2.0 * (layer.weight.len() * oh * ow) as f64;
+        let forward = median(fs);
+        rows.push(serde_json::json!({
+            "layer": i,
+            "inputs": layer.inputs,
+            "outputs": [layer.outputs, oh, ow],
+            "kernel": layer.kernel,
+            "forward_ms": round(1e3 * forward, 3),
+            "backward_ms": round(1e3 * median(bs), 3),
+            "forward_gflop_per_s": round(flop / forward / 1e9, 1),
+        }));
+        x = y.iter().map(|v| v.max(0.0)).collect();
+        (h, w) = (oh, ow);
+    }
+    rows.into()
 }
 
 /// Points along `rays` random rays across the unit cube (near z = 0 to far z = 1, as the NDC
@@ -517,7 +570,8 @@ fn main() -> std::process::ExitCode {
             reps,
             height,
             width,
-        } => bench_pose_net(threads, reps.max(1), height, width),
+            layers,
+        } => bench_pose_net(threads, reps.max(1), height, width, layers),
         Bench::HashGrid {
             rays,
             samples,

@@ -69,6 +69,8 @@ pub(crate) struct Shape {
 pub(crate) struct Padded {
     data: Vec<f32>,
     pw: usize,
+    /// Taps a channel: `k * k`.
+    per_channel: usize,
     /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`.
     taps: Vec<usize>,
 }
@@ -93,7 +95,12 @@ impl Padded {
             .flat_map(|c| (0..k).flat_map(move |ky| (0..k).map(move |kx| (c, ky, kx))))
             .map(|(c, ky, kx)| c * ph * pw + ky * pw + kx)
             .collect();
-        Self { data, pw, taps }
+        Self {
+            data,
+            pw,
+            per_channel: k * k,
+            taps,
+        }
     }
 
     /// Where output pixel `(oy, ox)`'s window starts.
@@ -147,8 +154,10 @@ pub(crate) fn forward_rows(
     y
 }
 
-/// [`forward_rows`], one group of outputs at a time, [`PIXELS`] pixels a block (then one at a
-/// time).
+/// [`forward_rows`], one group of outputs at a time, row by row, [`PIXELS`] pixels a block
+/// (then one at a time). A row's sums are taken one input channel at a time (kept between
+/// channels in `partial`), so that the weights a pass reads (one channel's taps, 3 KB for
+/// the first layer) stay in L1 beside the input rows; the order of the sums is the taps'.
 #[target_feature(enable = "avx2,fma")]
 fn forward_kernel(
     s: &Shape,
@@ -159,6 +168,7 @@ fn forward_kernel(
     y: &mut [f32],
 ) {
     let n = rows.len() * s.ow;
+    let kk = x.per_channel;
     let groups = wt
         .chunks_exact(x.taps.len() * GROUP)
         .zip(bias.chunks_exact(GROUP));
@@ -166,44 +176,53 @@ fn forward_kernel(
         // SAFETY: `bias` holds `GROUP` floats.
         let b: [__m256; V] =
             std::array::from_fn(|v| unsafe { _mm256_loadu_ps(bias.as_ptr().add(v * LANES)) });
-        let mut store = |acc: &[[__m256; V]], at: usize| {
-            for (j, a) in acc.iter().enumerate() {
-                for (v, a) in a.iter().enumerate() {
-                    for (l, value) in lanes(*a).into_iter().enumerate() {
-                        y[(g * GROUP + v * LANES + l) * n + at + j] = value;
-                    }
+        let mut partial = vec![b; s.ow];
+        for (t, oy) in rows.clone().enumerate() {
+            partial.fill(b);
+            for (wt, taps) in wt.chunks_exact(kk * GROUP).zip(x.taps.chunks_exact(kk)) {
+                let mut blocks = partial.chunks_exact_mut(PIXELS);
+                for (i, acc) in blocks.by_ref().enumerate() {
+                    let base = x.base(s, oy, i * PIXELS);
+                    let sums = pixels::<PIXELS>(
+                        x,
+                        (wt, taps),
+                        std::array::from_fn(|j| acc[j]),
+                        base,
+                        s.stride,
+                    );
+                    acc.copy_from_slice(&sums);
+                }
+                let done = s.ow - s.ow % PIXELS;
+                for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
+                    let base = x.base(s, oy, done + j);
+                    *acc = pixels::<1>(x, (wt, taps), [*acc], base, s.stride)[0];
                 }
             }
-        };
-        for (t, oy) in rows.clone().enumerate() {
-            let mut ox = 0;
-            while ox + PIXELS <= s.ow {
-                let acc = pixels::<PIXELS>(x, wt, b, x.base(s, oy, ox), s.stride);
-                store(&acc, t * s.ow + ox);
-                ox += PIXELS;
-            }
-            for ox in ox..s.ow {
-                let acc = pixels::<1>(x, wt, b, x.base(s, oy, ox), s.stride);
-                store(&acc, t * s.ow + ox);
+            for (ox, a) in partial.iter().enumerate() {
+                for (v, a) in a.iter().enumerate() {
+                    for (l, value) in lanes(*a).into_iter().enumerate() {
+                        y[(g * GROUP + v * LANES + l) * n + t * s.ow + ox] = value;
+                    }
+                }
             }
         }
     }
 }
 
-/// `P` output pixels, `stride` apart from the window at `base`: every tap's [`V`] weight
-/// vectors (rows of `wt`) times each pixel's input, onto `bias`.
+/// `P` output pixels, `stride` apart from the window at `base`: each tap's [`V`] weight
+/// vectors (`taps.0`, a row of `GROUP` a tap) times each pixel's input at the tap's offset
+/// (`taps.1`), onto `acc`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn pixels<const P: usize>(
     x: &Padded,
-    wt: &[f32],
-    bias: [__m256; V],
+    (wt, taps): (&[f32], &[usize]),
+    mut acc: [[__m256; V]; P],
     base: usize,
     stride: usize,
 ) -> [[__m256; V]; P] {
-    let mut acc = [bias; P];
     let data = x.data.as_ptr();
-    for (w, off) in wt.chunks_exact(GROUP).zip(&x.taps) {
+    for (w, off) in wt.chunks_exact(GROUP).zip(taps) {
         // SAFETY: each chunk holds `GROUP` floats.
         let w: [__m256; V] =
             std::array::from_fn(|v| unsafe { _mm256_loadu_ps(w.as_ptr().add(v * LANES)) });

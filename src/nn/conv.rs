@@ -1,11 +1,12 @@
 //! Conv2d (stride 2, zero padding `(k - 1) / 2`, as the pose net's layers) by im2col + GEMM,
 //! and global average pooling, each with its backward pass. Tensors are one image, CHW.
 //!
-//! Layers with 16 or 32 outputs (the pose net's first two) run direct AVX2 kernels
+//! Layers with 16, 32 or 64 outputs (the pose net's first three) run direct AVX2 kernels
 //! (`conv_avx2`) where the CPU has them, unless `SANERF_SCALAR=1`: their im2col is many taps
 //! deep for few outputs, and copying it cost more than the products. The input gradient of
-//! such a layer is direct too where its inputs are 16 or 32 (the second layer's), and
-//! `col2im(W^T dy)` otherwise. Direct kernels on the deeper layers were slower or no faster.
+//! such a layer is direct too where its inputs are 16, 32 or 64 (the second and third
+//! layers'), and `col2im(W^T dy)` otherwise. On the fourth layer (128 outputs) the direct
+//! kernels were slower than im2col + GEMM.
 
 use rayon::prelude::*;
 
@@ -598,8 +599,8 @@ mod tests {
         }
     }
 
-    /// The direct kernels against the im2col + GEMM path and the definition, for both output
-    /// counts they serve and every kernel size, on sizes that leave partial pixel and tap
+    /// The direct kernels against the im2col + GEMM path and the definition, for every output
+    /// count they serve and every kernel size, on sizes that leave partial pixel and tap
     /// blocks; and the same bits in a 1-thread and a 2-thread pool.
     #[test]
     fn the_direct_kernels_match_the_gemm_path() {
@@ -608,7 +609,14 @@ mod tests {
             return;
         }
         let (h, w) = (23, 2 * TILE_COLUMNS / 9 + 13);
-        let layers = [(9, 16, 7), (16, 32, 5), (3, 16, 3), (2, 32, 7), (32, 16, 3)];
+        let layers = [
+            (9, 16, 7),
+            (16, 32, 5),
+            (32, 64, 3),
+            (3, 16, 3),
+            (2, 32, 7),
+            (32, 16, 3),
+        ];
         for (inputs, outputs, k) in layers {
             let c = Conv2d {
                 inputs,

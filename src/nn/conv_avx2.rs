@@ -29,8 +29,10 @@ const V: usize = 2;
 const GROUP: usize = V * LANES;
 /// Pixels a forward block computes at once (`V * PIXELS` accumulators).
 const PIXELS: usize = 6;
-/// The most outputs a layer may have for these kernels (each group reads the whole input).
-const MAX_OUTPUTS: usize = 32;
+/// The most outputs (or, for the input gradient, inputs) a layer may have for these kernels:
+/// each group of outputs reads the whole input. At 128 (the pose net's fourth layer) they were
+/// slower than im2col + GEMM.
+const MAX_OUTPUTS: usize = 64;
 /// Taps a weight-gradient block computes at once (`V * TAPS` accumulators).
 const TAPS: usize = 6;
 

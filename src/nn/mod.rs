@@ -3,8 +3,8 @@
 //! - [`gemm`]: row-major sgemm with either operand transposed.
 //! - [`layers`]: dense, ReLU, softplus, sigmoid and positional encoding, each with a
 //!   hand-written backward pass checked against finite differences.
-//! - [`conv`]: Conv2d (im2col + GEMM, or direct AVX2 kernels for the layers with 16 or 32
-//!   outputs, `conv_avx2`) and global average pooling, with backward passes.
+//! - [`conv`]: Conv2d (im2col + GEMM, or direct AVX2 kernels for the layers with 16, 32 or
+//!   64 outputs, `conv_avx2`) and global average pooling, with backward passes.
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
 //! - [`hash_grid`]: instant-ngp's multiresolution hash encoding, forward and backward; its

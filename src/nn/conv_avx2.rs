@@ -2,13 +2,15 @@
 //! ([`super::conv`]), where im2col + GEMM spends its time copying patches: the pose net's
 //! first layer (9 channels, 7x7) has an im2col of 441 x 47 628 floats for 16 outputs.
 //!
-//! Outputs are taken 16 channels at a time (two vectors, whose weights for a 7x7 kernel on 9
-//! channels, 28 KB, stay in L1), and register-blocked over pixels (forward) or taps (weight
-//! gradient), so that each load feeds several fused multiply-adds. The input is
-//! read from a zero-padded copy, so no tap is bounds-tested. The sums run in another order
-//! than the GEMM's, with fused multiply-adds: results agree with the scalar path to rounding
-//! (the tests in `conv` state the tolerance), not bit for bit. Within a kernel the order is
-//! fixed by the shape, so the thread count changes no result.
+//! Outputs are taken 16 channels at a time (two vectors) and register-blocked over pixels
+//! (forward) or taps (weight gradient), so that each load feeds several fused multiply-adds;
+//! the forward pass takes one input channel at a time, so that the weights it reads (3 KB for
+//! a 7x7 kernel) stay in L1 beside the input rows. The input gradient is taken 16 input
+//! channels at a time, over blocks of output pixels. The input is read from a zero-padded
+//! copy, so no tap is bounds-tested. The sums run in another order than the GEMM's, with fused
+//! multiply-adds: results agree with the im2col + GEMM path to rounding (the tests in `conv`
+//! state the tolerance), not bit for bit. Within a kernel the order is fixed by the shape, so
+//! the thread count changes no result.
 #![expect(
     unsafe_code,
     reason = "SIMD intrinsics, and unchecked reads of the padded input"
@@ -41,7 +43,7 @@ pub(crate) fn available() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// Whether a layer with `outputs` channels has kernels here.
+/// Whether a layer with `outputs` channels has forward and weight-gradient kernels here.
 pub(crate) fn supports(outputs: usize) -> bool {
     outputs > 0 && outputs.is_multiple_of(GROUP) && outputs <= MAX_OUTPUTS
 }

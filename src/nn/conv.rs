@@ -584,19 +584,31 @@ mod tests {
                 .collect();
             let ws = [0, 5, c.weight.len() - 1];
             check_gradients(&c, &x, (h, w), &dy, &xs, &ws, 1e-1, 2e-2);
-            let pool = |n: usize| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(n)
-                    .build()
-                    .unwrap()
-                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, true)))
-            };
-            let (one, two) = (pool(1), pool(2));
-            assert!(
-                one.0 == two.0 && one.1 == two.1,
-                "k {k}: threads change the result"
-            );
+            assert_thread_independent(&c, &x, (h, w), &dy, &format!("k {k}"));
         }
+    }
+
+    /// Asserts that `c`'s forward and backward passes give the same bits in a 1-thread and a
+    /// 2-thread pool.
+    fn assert_thread_independent(
+        c: &Conv2d,
+        x: &[f32],
+        (h, w): (usize, usize),
+        dy: &[f32],
+        what: &str,
+    ) {
+        let pool = |n: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap()
+                .install(|| (c.forward(x, h, w), c.backward(x, h, w, dy, true)))
+        };
+        let (one, two) = (pool(1), pool(2));
+        assert!(
+            one.0 == two.0 && one.1 == two.1,
+            "{what}: threads change the result"
+        );
     }
 
     /// The direct kernels against the im2col + GEMM path and the definition, for every output
@@ -663,18 +675,7 @@ mod tests {
             let xs = [0, w - 1, 5 * w + 7, (h - 1) * w + w / 2, x.len() - 1];
             let ws = [0, c.weight.len() / 2, c.weight.len() - 1];
             check_gradients(&c, &x, (h, w), &dy, &xs, &ws, 1e-1, 2e-2);
-            let pool = |n: usize| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(n)
-                    .build()
-                    .unwrap()
-                    .install(|| (c.forward(&x, h, w), c.backward(&x, h, w, &dy, true)))
-            };
-            let (one, two) = (pool(1), pool(2));
-            assert!(
-                one.0 == two.0 && one.1 == two.1,
-                "{inputs}x{outputs} k{k}: threads change the result"
-            );
+            assert_thread_independent(&c, &x, (h, w), &dy, &format!("{inputs}x{outputs} k{k}"));
         }
     }
 

@@ -23,6 +23,7 @@ use sanerf::geom::rays::{Ray, ndc_ray, ndc_ray_backward, ray_from_pixel};
 use sanerf::nn::adam::{Adam, AdamConfig};
 use sanerf::nn::field::{Field, FieldConfig, FieldKind};
 use sanerf::nn::hash_grid::{HashGrid, HashGridConfig};
+use sanerf::nn::layers::relu;
 use sanerf::nn::pose_net::PoseNet;
 use sanerf::render::batch::{Fields, Sampling, render, render_backward, render_for_backward};
 use sanerf::rng::SplitMix64;
@@ -470,7 +471,7 @@ fn pose_net_layers(
             "backward_ms": round(1e3 * median(bs), 3),
             "forward_gflop_per_s": round(flop / forward / 1e9, 1),
         }));
-        x = y.iter().map(|v| v.max(0.0)).collect();
+        x = relu(&y);
         (h, w) = (oh, ow);
     }
     rows.into()

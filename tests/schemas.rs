@@ -171,6 +171,13 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         ..Default::default()
     };
     w.write("/metrics/poses", &poses).unwrap();
+    w.write("/pose_net/trajectory", &poses).unwrap();
+    let cloud = sanerf::channels::messages::point_cloud(
+        &[glam::Vec3::new(0.5, -1.0, 2.0)],
+        &[glam::Vec3::new(1.0, 0.0, 0.5)],
+        "reference",
+    );
+    w.write("/render/keypoints3d", &cloud).unwrap();
     // sanerf-render's file.
     w.write("/render/path/poses", &poses).unwrap();
     let frame = foxglove::messages::RawImage {
@@ -182,6 +189,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         ..Default::default()
     };
     w.write("/render/cam00/image", &frame).unwrap();
+    w.write("/render/cam00/rgb", &frame).unwrap();
     w.write("/render/path/image", &frame).unwrap();
     log.end(w, "", 0).unwrap();
     let bytes = log.memory_file(Stage::Ingest).unwrap();
@@ -213,7 +221,10 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         let dynamic = DynamicMessage::decode(desc, msg.data.as_ref()).unwrap();
         let field = |name: &str| dynamic.get_field_by_name(name).map(|v| v.into_owned());
         match msg.channel.topic.as_str() {
-            "/ingest/cam00/image" | "/render/cam00/image" | "/render/path/image" => {
+            "/ingest/cam00/image"
+            | "/render/cam00/image"
+            | "/render/cam00/rgb"
+            | "/render/path/image" => {
                 assert_eq!(field("encoding"), Some(Value::String("rgb8".into())));
             }
             "/ingest/cam00/calibration" => assert_eq!(field("width"), Some(Value::U32(2))),
@@ -265,7 +276,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(29)));
+                assert_eq!(field("message_count"), Some(Value::U64(32)));
             }
             "/pose_net/tf" | "/metrics/aligned_tf" => {
                 let Some(Value::List(t)) = field("transforms") else {
@@ -278,7 +289,14 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
                 field("rotation_error_deg"),
                 Some(Value::List(vec![Value::F64(1.0), Value::F64(2.0)]))
             ),
-            "/metrics/poses" | "/render/path/poses" => {
+            "/render/keypoints3d" => {
+                assert_eq!(field("point_stride"), Some(Value::U32(16)));
+                let Some(Value::List(f)) = field("fields") else {
+                    panic!("no fields")
+                };
+                assert_eq!(f.len(), 7, "x y z red green blue alpha");
+            }
+            "/metrics/poses" | "/render/path/poses" | "/pose_net/trajectory" => {
                 let Some(Value::List(p)) = field("poses") else {
                     panic!("no poses")
                 };
@@ -291,7 +309,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         }
         checked += 1;
     }
-    assert_eq!(checked, 30);
+    assert_eq!(checked, 33);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use common::{sanerf_run, temp_dir};
+use sanerf::channels::messages::read_point_cloud;
 use sanerf::channels::read_stage_file;
 use sanerf::stages::Stage;
 use sanerf::stages::metrics::load_checkpoint;
@@ -71,6 +72,40 @@ fn smoke_training_logs_every_training_channel_and_checkpoints() {
     }
     assert_eq!(count("/pose_net/tf"), 1);
     assert_eq!(count("/ray_batch/stats"), 1);
+    let trajectory = foxglove::messages::PosesInFrame::decode(
+        record
+            .on("/pose_net/trajectory")
+            .next()
+            .unwrap()
+            .data
+            .as_slice(),
+    )
+    .unwrap();
+    assert_eq!(trajectory.poses.len(), 20, "every camera, in camera order");
+    // The step's keypoint rays' expected points (8 correspondences, 3 rays each).
+    let clouds: Vec<_> = record.on("/render/keypoints3d").collect();
+    assert_eq!(clouds.len(), 1);
+    let cloud = foxglove::messages::PointCloud::decode(clouds[0].data.as_slice()).unwrap();
+    let points = read_point_cloud(&cloud);
+    assert!(!points.is_empty() && points.len() <= 24, "{}", points.len());
+    assert!(
+        points.iter().all(|(p, _)| p.is_finite() && p.z > 0.0),
+        "world points in front of the reference camera: {points:?}"
+    );
+    // The step's three views rendered at steps 0 and 5 (64x48: narrower than image_width).
+    let renders: Vec<_> = record
+        .messages
+        .iter()
+        .filter(|m| m.topic.starts_with("/render/cam") && m.topic.ends_with("/rgb"))
+        .collect();
+    assert_eq!(renders.len(), 6);
+    for m in renders {
+        let img = foxglove::messages::RawImage::decode(m.data.as_slice()).unwrap();
+        assert_eq!(
+            (img.width, img.height, img.data.len()),
+            (64, 48, 64 * 48 * 3)
+        );
+    }
     let poses = foxglove::messages::PosesInFrame::decode(
         record.on("/metrics/poses").last().unwrap().data.as_slice(),
     )

@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::{Parser, ValueEnum};
 use glam::{Affine3A, Vec3};
+use sanerf::channels::messages::{rgb8_image, to_rgb8};
 use sanerf::channels::{LogTarget, McapLog, RunMetadata, camera_topic};
 use sanerf::geom::path::{interpolate, spiral};
 use sanerf::metrics::{ImageF, psnr};
@@ -78,27 +79,6 @@ fn main() -> ExitCode {
     })
 }
 
-fn raw_image(rgb: &[Vec3], w: u32, h: u32, frame_id: String) -> foxglove::messages::RawImage {
-    foxglove::messages::RawImage {
-        timestamp: None,
-        frame_id,
-        width: w,
-        height: h,
-        encoding: "rgb8".to_owned(),
-        step: w * 3,
-        data: to_rgb8(rgb).into(),
-    }
-}
-
-fn to_rgb8(rgb: &[Vec3]) -> Vec<u8> {
-    rgb.iter()
-        .flat_map(|c| {
-            c.to_array()
-                .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-        })
-        .collect()
-}
-
 fn save_png(path: &Path, rgb: &[Vec3], w: u32, h: u32) -> anyhow::Result<()> {
     let img = image::RgbImage::from_raw(w, h, to_rgb8(rgb)).context("image size")?;
     img.save(path).with_context(|| path.display().to_string())
@@ -164,7 +144,7 @@ fn render(args: &Args) -> anyhow::Result<PathBuf> {
             });
             w.write(
                 &camera_topic("render", k, "image"),
-                &raw_image(&rgb, cam.width, cam.height, format!("cam{k:02}")),
+                &rgb8_image(&rgb, cam.width, cam.height, format!("cam{k:02}")),
             )?;
             bar.inc(1);
         }
@@ -197,7 +177,7 @@ fn render(args: &Args) -> anyhow::Result<PathBuf> {
             )?;
             w.write(
                 "/render/path/image",
-                &raw_image(&rgb, cam.width, cam.height, "path".into()),
+                &rgb8_image(&rgb, cam.width, cam.height, "path".into()),
             )?;
             bar.inc(1);
         }

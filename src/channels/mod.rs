@@ -7,6 +7,7 @@
 
 mod checkpoint;
 pub mod disk;
+pub mod messages;
 mod reader;
 mod writer;
 
@@ -49,7 +50,13 @@ macro_rules! foxglove_message {
         }
     )*};
 }
-foxglove_message!(RawImage, CameraCalibration, PosesInFrame, FrameTransforms);
+foxglove_message!(
+    RawImage,
+    CameraCalibration,
+    PosesInFrame,
+    FrameTransforms,
+    PointCloud
+);
 
 macro_rules! sanerf_message {
     ($($ty:ident),* $(,)?) => {$(
@@ -131,8 +138,20 @@ pub const ALL: &[ChannelSpec] = &[
         schema: "foxglove.FrameTransforms",
     },
     ChannelSpec {
+        topic: "/pose_net/trajectory",
+        schema: "foxglove.PosesInFrame",
+    },
+    ChannelSpec {
         topic: "/ray_batch/stats",
         schema: "sanerf.RayBatchStats",
+    },
+    ChannelSpec {
+        topic: "/render/camNN/rgb",
+        schema: "foxglove.RawImage",
+    },
+    ChannelSpec {
+        topic: "/render/keypoints3d",
+        schema: "foxglove.PointCloud",
     },
     ChannelSpec {
         topic: "/loss/total",
@@ -230,6 +249,7 @@ pub fn schema_data(name: &str) -> Option<Cow<'static, [u8]>> {
         "foxglove.CameraCalibration" => Some(<fx::CameraCalibration as Message>::schema_data()),
         "foxglove.PosesInFrame" => Some(<fx::PosesInFrame as Message>::schema_data()),
         "foxglove.FrameTransforms" => Some(<fx::FrameTransforms as Message>::schema_data()),
+        "foxglove.PointCloud" => Some(<fx::PointCloud as Message>::schema_data()),
         n if n.starts_with("sanerf.") => Some(Cow::Borrowed(SANERF_DESCRIPTOR_SET)),
         _ => None,
     }

@@ -8,6 +8,7 @@ use bevy_ecs::schedule::Schedule;
 use glam::{Affine3A, Quat};
 use serde::{Deserialize, Serialize};
 
+use super::metrics::poses_in_frame;
 use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
@@ -17,10 +18,13 @@ use crate::geom::pose::{Pose6, compose};
 use crate::nn::adam::AdamConfig;
 use crate::nn::pose_net::{Init, PoseNetCache};
 use crate::train::polish::{bearing_matches, polish, polish_net};
-use crate::train::state::{current_poses, predict, rows};
+use crate::train::state::{current_poses, latest_poses, predict, rows};
 
 /// Topic of the step's two predicted transforms.
 pub const TF_TOPIC: &str = "/pose_net/tf";
+/// Every camera's latest pose (foxglove.PosesInFrame, camera-index order, the identity where
+/// a camera has none yet), logged with `/pose_net/tf`.
+pub const TRAJECTORY_TOPIC: &str = "/pose_net/trajectory";
 
 /// Config of `[pose_net]`.
 #[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -32,7 +36,7 @@ pub struct PoseNetConfig {
     pub decay_rate: f32,
     /// Steps per `decay_rate` factor (0: no decay).
     pub decay_steps: u64,
-    /// Log `/pose_net/tf` every this many steps.
+    /// Log `/pose_net/tf` and `/pose_net/trajectory` every this many steps.
     pub log_every: u64,
     /// Weight initialisation: `he` (default) or `xavier` (the paper's code).
     pub init: Init,
@@ -390,7 +394,10 @@ fn pose_net_system(
                 (frames[2], world_from_camera[2]),
             ],
         );
-        log.writer()?.write(TF_TOPIC, &tf)?;
+        let w = log.writer()?;
+        w.write(TF_TOPIC, &tf)?;
+        let trajectory = poses_in_frame(&latest_poses(state, s));
+        w.write(TRAJECTORY_TOPIC, &trajectory)?;
     }
     commands.insert_resource(PredictedPoses {
         frames,

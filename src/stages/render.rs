@@ -1,18 +1,29 @@
 //! Stage `render`: CPU volume rendering of the step's rays, coarse then fine
-//! ([`crate::render::batch`]), through the field profile of DESIGN.md §3.
+//! ([`crate::render::batch`]), through the field profile of DESIGN.md §3. It logs the
+//! keypoint rays' expected 3D points (`/render/keypoints3d`, foxglove.PointCloud, in the
+//! reference camera's frame, coloured by their pixels) every `log_every` steps, and renders
+//! of the step's three views at their current poses (`/render/camNN/rgb`,
+//! foxglove.RawImage, `image_width` wide) every `image_every` steps and at the last.
 
 use bevy_ecs::prelude::{Commands, IntoScheduleConfigs, IntoSystem, Res, ResMut, Resource};
 use bevy_ecs::schedule::Schedule;
 use serde::{Deserialize, Serialize};
 
+use super::pose_net::PredictedPoses;
 use super::ray_batch::Rays;
-use super::training::{LastStep, TrainSetup, Trainer};
+use super::training::{LastStep, TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::{Seed, Step};
+use crate::channels::messages::{point_cloud, rgb8_image};
+use crate::channels::{camera_frame, camera_topic};
 use crate::nn::field::{FieldConfig, FieldKind};
 use crate::nn::hash_grid::HashGridConfig;
 use crate::render::batch::{Fields, RayRender, Sampling, render_for_backward};
+use crate::train::eval::{keypoint_points, render_view};
 use crate::train::state::TrainState;
+
+/// The step's keypoint rays' expected 3D points, in the reference camera's frame.
+pub const KEYPOINTS_TOPIC: &str = "/render/keypoints3d";
 
 /// Config of `[render]`.
 #[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -41,6 +52,15 @@ pub struct RenderConfig {
     /// Coarse-to-fine (hashgrid): the finer levels open one by one over this fraction of the
     /// steps (BARF's schedule for encodings); 0 opens them all from the start.
     pub coarse_to_fine: f32,
+    /// Log `/render/keypoints3d` (the step's keypoint rays' expected 3D points) every this
+    /// many steps (0: never).
+    pub log_every: u64,
+    /// Render the step's three views at their current poses into `/render/camNN/rgb` every
+    /// this many steps and at the last step (0: never).
+    pub image_every: u64,
+    /// Width of those renders in pixels (at most the image's own; the height keeps the
+    /// aspect ratio).
+    pub image_width: u32,
 }
 
 impl Default for RenderConfig {
@@ -58,6 +78,9 @@ impl Default for RenderConfig {
             fine_samples: 64,
             fine_field: None,
             coarse_to_fine: 0.0,
+            log_every: 10,
+            image_every: 1000,
+            image_width: 128,
         }
     }
 }
@@ -100,6 +123,9 @@ impl RenderConfig {
         if (0..3).any(|k| self.box_max[k] <= self.box_min[k]) {
             return bad("box_max", "must exceed box_min on every axis");
         }
+        if self.image_every > 0 && self.image_width < 8 {
+            return bad("image_width", "must be at least 8 pixels");
+        }
         Ok(())
     }
 
@@ -130,7 +156,9 @@ fn render_system(
     cfg: Res<RenderConfig>,
     setup: Res<TrainSetup>,
     rays: Res<Rays>,
+    poses: Res<PredictedPoses>,
     mut trainer: ResMut<Trainer>,
+    mut log: ResMut<TrainLog>,
     seed: Res<Seed>,
     step: Res<Step>,
     last: Res<LastStep>,
@@ -147,6 +175,25 @@ fn render_system(
     let s = cfg.sampling(setup.t_range, true);
     let salt = seed.0.wrapping_mul(0x9e37_79b9).wrapping_add(step.0);
     let out = render_for_backward(fields(&trainer.0), &rays.0.rays, s, salt);
+    let space = &setup.setup.space;
+    if cfg.log_every > 0 && step.0.is_multiple_of(cfg.log_every) {
+        let (points, colours) = keypoint_points(&rays.0, &out, space);
+        let cloud = point_cloud(&points, &colours, "reference");
+        log.writer()?.write(KEYPOINTS_TOPIC, &cloud)?;
+    }
+    if cfg.image_every > 0 && (step.0.is_multiple_of(cfg.image_every) || step.0 == last.0) {
+        let sampling = cfg.sampling(setup.t_range, false);
+        for (frame, pose) in poses.frames.iter().zip(&poses.world_from_camera) {
+            let full = &setup.setup.cameras[*frame];
+            let w = cfg.image_width.min(full.width);
+            let h = ((u64::from(full.height) * u64::from(w)) / u64::from(full.width)).max(1);
+            let cam = full.resized(w, h as u32);
+            let rgb = render_view(fields(&trainer.0), &cam, pose, space, sampling);
+            let image = rgb8_image(&rgb, cam.width, cam.height, camera_frame(*frame));
+            log.writer()?
+                .write(&camera_topic("render", *frame, "rgb"), &image)?;
+        }
+    }
     commands.insert_resource(Renders(out));
     Ok(())
 }

@@ -256,6 +256,24 @@ pub fn predict(
     )
 }
 
+/// Every camera's latest pose without a forward pass of the pose net: per-frame poses as
+/// they are, the pose net's as it last predicted them (`TrainState::poses`); `None` for a
+/// camera that has none yet, and for test views.
+pub fn latest_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>> {
+    if state.frame_poses.is_some() {
+        return current_poses(state, setup);
+    }
+    let mut poses: Vec<Option<Affine3A>> = state
+        .poses
+        .iter()
+        .enumerate()
+        .map(|(k, p)| p.as_ref().filter(|_| !setup.is_test[k]).map(affine))
+        .collect();
+    poses.resize(setup.images.len(), None);
+    poses[setup.reference] = Some(Affine3A::IDENTITY);
+    poses
+}
+
 /// Every camera's current world_from_camera from fresh pose-net passes along
 /// [`Setup::pose_order`], or from the per-frame parameters (the reference is the identity; an
 /// uncovered frame, and with per-frame poses a test view, is `None`).

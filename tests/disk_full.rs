@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use common::{sanerf_run, temp_dir};
 use sanerf::channels::disk::FAIL_AFTER_BYTES;
+use sanerf::channels::run_log::LOG_TOPIC;
 use sanerf::channels::{OwnedMessage, STAGE_SECS_TOPIC, read_stage_file};
 use sanerf::stages::Stage;
 use sanerf::stages::metrics::load_checkpoint;
@@ -37,7 +38,7 @@ fn payloads(run_dir: &Path, stage: Stage) -> Option<Vec<OwnedMessage>> {
         record
             .messages
             .into_iter()
-            .filter(|m| m.topic != STAGE_SECS_TOPIC)
+            .filter(|m| m.topic != STAGE_SECS_TOPIC && m.topic != LOG_TOPIC)
             .collect(),
     )
 }

@@ -9,6 +9,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use common::{Synthetic, pipeline, run, run_ok, sanerf_run, temp_dir};
+use sanerf::channels::run_log::LOG_TOPIC;
 use sanerf::channels::{OwnedMessage, STAGE_SECS_TOPIC, read_stage, read_stage_file, scan};
 use sanerf::stages::Stage;
 
@@ -37,7 +38,7 @@ fn stage_payloads(run_dir: &Path, stage: Stage) -> Vec<OwnedMessage> {
     record
         .messages
         .into_iter()
-        .filter(|m| m.topic != STAGE_SECS_TOPIC)
+        .filter(|m| m.topic != STAGE_SECS_TOPIC && m.topic != LOG_TOPIC)
         .collect()
 }
 

@@ -172,6 +172,13 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
     };
     w.write("/metrics/poses", &poses).unwrap();
     w.write("/pose_net/trajectory", &poses).unwrap();
+    let line = foxglove::messages::Log {
+        level: foxglove::messages::log::Level::Info as i32,
+        message: "step 3: loss 0.5".into(),
+        name: "sanerf".into(),
+        ..Default::default()
+    };
+    w.write("/pipeline/log", &line).unwrap();
     let cloud = sanerf::channels::messages::point_cloud(
         &[glam::Vec3::new(0.5, -1.0, 2.0)],
         &[glam::Vec3::new(1.0, 0.0, 0.5)],
@@ -276,7 +283,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(32)));
+                assert_eq!(field("message_count"), Some(Value::U64(33)));
             }
             "/pose_net/tf" | "/metrics/aligned_tf" => {
                 let Some(Value::List(t)) = field("transforms") else {
@@ -289,6 +296,12 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
                 field("rotation_error_deg"),
                 Some(Value::List(vec![Value::F64(1.0), Value::F64(2.0)]))
             ),
+            "/pipeline/log" => {
+                assert_eq!(
+                    field("message"),
+                    Some(Value::String("step 3: loss 0.5".into()))
+                );
+            }
             "/render/keypoints3d" => {
                 assert_eq!(field("point_stride"), Some(Value::U32(16)));
                 let Some(Value::List(f)) = field("fields") else {
@@ -309,7 +322,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         }
         checked += 1;
     }
-    assert_eq!(checked, 33);
+    assert_eq!(checked, 34);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

@@ -115,6 +115,24 @@ fn smoke_training_logs_every_training_channel_and_checkpoints() {
         20,
         "one pose per camera, in camera order"
     );
+    // The run's log lines are kept with it: the evaluation lines that the progress bar shows.
+    let lines: Vec<String> = record
+        .on("/pipeline/log")
+        .map(|m| {
+            foxglove::messages::Log::decode(m.data.as_slice())
+                .unwrap()
+                .message
+        })
+        .collect();
+    for step in [0, 3, 5] {
+        let head = format!("step {step}: loss ");
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.starts_with(&head) && l.contains(" dB test")),
+            "no `{head}` line in /pipeline/log: {lines:?}"
+        );
+    }
     let s = state(&rd, 6);
     assert_eq!(s.step, 6);
     assert!(rd.join("ckpt/step_000003.mcap").exists());

@@ -3,8 +3,12 @@
 //! Exit codes: 0 success, 1 error (a stage that is not implemented yet included),
 //! 2 usage.
 
+use sanerf::channels::run_log::RunLogLayer;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use tracing_subscriber::filter::LevelFilter;
+use tracing_subscriber::layer::{Layer as _, SubscriberExt as _};
+use tracing_subscriber::util::SubscriberInitExt as _;
 
 use anyhow::Context as _;
 use clap::Parser;
@@ -73,11 +77,16 @@ fn main() -> ExitCode {
     let filter =
         tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    // Lines go to stderr as RUST_LOG says (info by default), and through the run-log layer
+    // into the stage files (`/pipeline/log`), info and above whatever RUST_LOG says.
+    let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_target(false)
         .with_ansi(ansi)
+        .with_filter(filter);
+    tracing_subscriber::registry()
+        .with(stderr)
+        .with(RunLogLayer::new().with_filter(LevelFilter::INFO))
         .init();
     match run_cli(&cli) {
         Ok(()) => ExitCode::SUCCESS,

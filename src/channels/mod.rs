@@ -9,6 +9,7 @@ mod checkpoint;
 pub mod disk;
 pub mod messages;
 mod reader;
+pub mod run_log;
 mod writer;
 
 use std::borrow::Cow;
@@ -55,7 +56,8 @@ foxglove_message!(
     CameraCalibration,
     PosesInFrame,
     FrameTransforms,
-    PointCloud
+    PointCloud,
+    Log
 );
 
 macro_rules! sanerf_message {
@@ -92,7 +94,8 @@ pub struct ChannelSpec {
 /// Topic of the StageEnd marker written at the end of every stage file.
 pub const STAGE_END_TOPIC: &str = "/pipeline/stage_end";
 /// Topic of each stage's wall-clock duration in seconds, written just before its StageEnd.
-/// The only payload that differs between two runs of the same config.
+/// With the log lines ([`run_log::LOG_TOPIC`]), the only payload that differs between two
+/// runs of the same config.
 pub const STAGE_SECS_TOPIC: &str = "/pipeline/stage_secs";
 
 /// Every channel the pipeline writes today. A stage that is not implemented yet has none.
@@ -132,6 +135,10 @@ pub const ALL: &[ChannelSpec] = &[
     ChannelSpec {
         topic: STAGE_SECS_TOPIC,
         schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
+        topic: run_log::LOG_TOPIC,
+        schema: "foxglove.Log",
     },
     ChannelSpec {
         topic: "/pose_net/tf",
@@ -250,6 +257,7 @@ pub fn schema_data(name: &str) -> Option<Cow<'static, [u8]>> {
         "foxglove.PosesInFrame" => Some(<fx::PosesInFrame as Message>::schema_data()),
         "foxglove.FrameTransforms" => Some(<fx::FrameTransforms as Message>::schema_data()),
         "foxglove.PointCloud" => Some(<fx::PointCloud as Message>::schema_data()),
+        "foxglove.Log" => Some(<fx::Log as Message>::schema_data()),
         n if n.starts_with("sanerf.") => Some(Cow::Borrowed(SANERF_DESCRIPTOR_SET)),
         _ => None,
     }

@@ -231,13 +231,17 @@ impl std::fmt::Debug for StageWriter {
 }
 
 impl StageWriter {
-    /// Marks everything written so far as complete without closing the file: a StageEnd
+    /// Marks everything written so far as complete without closing the file: the queued log
+    /// lines (`/pipeline/log`, when `sanerf-run` queues them: [`super::run_log`]), a StageEnd
     /// naming `checkpoint` at `step`, its metadata record, then flush and `sync_data`.
     /// Training marks its segment at every checkpoint.
     ///
     /// # Errors
     /// When a write fails.
     pub fn mark(&mut self, checkpoint: &str, step: u64) -> Result<(), LogError> {
+        for line in super::run_log::take_for_file() {
+            self.write(super::run_log::LOG_TOPIC, &line)?;
+        }
         let end = StageEnd {
             stage: self.stage.name().to_owned(),
             message_count: self.count,

@@ -128,6 +128,14 @@ fn bad_configs_fail_cleanly() {
             ),
         ),
         c(
+            "training renders too narrow to see",
+            "render.image_width".into(),
+            args(
+                good.display().to_string(),
+                &["--set", "render.image_width=2"],
+            ),
+        ),
+        c(
             "zero time budget",
             "run.max_minutes".into(),
             args(good.display().to_string(), &["--set", "run.max_minutes=0"]),

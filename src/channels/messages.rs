@@ -17,6 +17,11 @@ pub fn to_rgb8(rgb: &[Vec3]) -> Vec<u8> {
 
 /// An `rgb8` image of `w x h` colours in [0, 1], row by row.
 pub fn rgb8_image(rgb: &[Vec3], w: u32, h: u32, frame_id: String) -> RawImage {
+    rgb8_raw_image(to_rgb8(rgb), w, h, frame_id)
+}
+
+/// An `rgb8` image of `w x h` pixels given as bytes (`r g b` per pixel, row by row).
+pub fn rgb8_raw_image(rgb: Vec<u8>, w: u32, h: u32, frame_id: String) -> RawImage {
     RawImage {
         timestamp: None,
         frame_id,
@@ -24,7 +29,7 @@ pub fn rgb8_image(rgb: &[Vec3], w: u32, h: u32, frame_id: String) -> RawImage {
         height: h,
         encoding: "rgb8".to_owned(),
         step: w * 3,
-        data: to_rgb8(rgb).into(),
+        data: rgb.into(),
     }
 }
 

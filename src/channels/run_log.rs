@@ -83,7 +83,7 @@ impl Visit for Fields {
     fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
         if field.name() == "message" {
             self.message = format!("{value:?}");
-        } else if !field.name().starts_with("log.") {
+        } else {
             self.other(field, value);
         }
     }

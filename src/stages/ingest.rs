@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
+use crate::channels::messages::rgb8_raw_image;
 use crate::channels::proto::{ImageEntry, ImageManifest};
 use crate::channels::{McapLog, StageRecord, StageWriter, camera_frame, camera_topic};
 use crate::config::{Bound, check};
@@ -453,15 +454,7 @@ fn hex(bytes: &[u8]) -> String {
 pub fn write_messages(out: &IngestOutput, w: &mut StageWriter) -> Result<(), PipelineError> {
     for (i, (img, cam)) in out.images.0.iter().zip(&out.intrinsics.0).enumerate() {
         let frame_id = camera_frame(i);
-        let raw = foxglove::messages::RawImage {
-            timestamp: None,
-            frame_id: frame_id.clone(),
-            width: img.width,
-            height: img.height,
-            encoding: "rgb8".to_owned(),
-            step: img.width * 3,
-            data: img.rgb.clone().into(),
-        };
+        let raw = rgb8_raw_image(img.rgb.clone(), img.width, img.height, frame_id.clone());
         w.write(&camera_topic("ingest", i, "image"), &raw)?;
         let k = cam.k_row_major();
         let calibration = foxglove::messages::CameraCalibration {

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::app::{Preprocess, Step, TrainStep, build_world};
 use crate::channels::proto::ImageManifest;
 use crate::channels::{
-    LogTarget, McapLog, ReadError, RunMetadata, checkpoint_name, read_stage_file,
+    LogTarget, McapLog, ReadError, RunMetadata, checkpoint_files, checkpoint_name, read_stage_file,
 };
 use crate::config::Pipeline;
 use crate::stages::metrics::load_checkpoint;
@@ -279,13 +279,7 @@ pub fn run(pipeline: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError
 
 /// The newest readable checkpoint of `run_dir` written under config hash `hash`.
 fn latest_checkpoint(run_dir: &Path, hash: &str) -> Option<(PathBuf, TrainState)> {
-    let mut names: Vec<PathBuf> = std::fs::read_dir(run_dir.join("ckpt"))
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    names.sort();
-    for path in names.into_iter().rev() {
+    for (_, path) in checkpoint_files(&run_dir.join("ckpt")).into_iter().rev() {
         match load_checkpoint(&path) {
             Ok((state, h)) if h == hash => return Some((path, state)),
             Ok(_) => log::warn!(
@@ -423,6 +417,14 @@ fn train(
                 state.step,
                 path.display()
             );
+            // A kill between a checkpoint and the removal of the older ones left them.
+            if let Err(e) = crate::channels::prune_checkpoints(
+                &run_dir.join("ckpt"),
+                state.step,
+                f.metrics.keep_checkpoints,
+            ) {
+                log::warn!("{e}; older checkpoints are kept");
+            }
             // Optimiser settings come from this run's config (e.g. a lower rate after a
             // divergence); the moments and step counts are kept.
             let (pose, field) = (f.pose_net.adam(), f.loss.adam(f.render.field));

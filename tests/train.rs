@@ -11,7 +11,7 @@ use std::process::Output;
 
 use common::{sanerf_run, temp_dir};
 use sanerf::channels::messages::read_point_cloud;
-use sanerf::channels::read_stage_file;
+use sanerf::channels::{checkpoint_files, read_stage_file};
 use sanerf::stages::Stage;
 use sanerf::stages::metrics::load_checkpoint;
 use sanerf::train::state::TrainState;
@@ -349,41 +349,75 @@ fn finished_files(rd: &Path) -> Vec<(PathBuf, Vec<u8>)> {
         }
     }
     for p in checkpoint_paths(rd) {
+        // A running run may remove an older checkpoint meanwhile.
+        let Ok(bytes) = std::fs::read(&p) else {
+            continue;
+        };
         assert!(
-            load_checkpoint(&p).is_ok(),
+            load_checkpoint(&p).is_ok() || !p.exists(),
             "{} is under its final name but does not load",
             p.display()
         );
-        out.push((p.clone(), std::fs::read(&p).unwrap()));
+        out.push((p, bytes));
     }
     out.sort();
     out
 }
 
-/// The checkpoints of `rd` under their final names (`ckpt/*.mcap`).
+/// The checkpoints of `rd` under their final names (`ckpt/step_N.mcap`).
 fn checkpoint_paths(rd: &Path) -> Vec<PathBuf> {
-    std::fs::read_dir(rd.join("ckpt")).map_or_else(
-        |_| Vec::new(),
-        |d| {
-            d.filter_map(Result::ok)
-                .map(|e| e.path())
-                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-                .collect()
-        },
-    )
+    checkpoint_files(&rd.join("ckpt"))
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect()
 }
 
-/// How many checkpoints of `rd` are finished.
-fn checkpoints(rd: &Path) -> usize {
-    checkpoint_paths(rd).len()
+/// The steps of `rd`'s finished checkpoints, oldest first.
+fn checkpoint_steps(rd: &Path) -> Vec<u64> {
+    checkpoint_files(&rd.join("ckpt"))
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect()
+}
+
+/// The newest finished checkpoint's step (0 without one).
+fn newest_checkpoint(rd: &Path) -> u64 {
+    checkpoint_steps(rd).last().copied().unwrap_or(0)
+}
+
+/// The step in a checkpoint's file name (`step_N.mcap`).
+fn step_of(p: &Path) -> Option<u64> {
+    p.file_name()?
+        .to_str()?
+        .strip_prefix("step_")?
+        .strip_suffix(".mcap")?
+        .parse()
+        .ok()
+}
+
+/// Whether every file of `before` is still there byte for byte, or is a checkpoint that the
+/// run may have removed: older than the newest `keep` of `rd`.
+fn kept_or_pruned(before: &[(PathBuf, Vec<u8>)], rd: &Path, keep: usize) -> Result<(), String> {
+    let steps = checkpoint_steps(rd);
+    let oldest_kept = steps.len().checked_sub(keep).map_or(0, |i| steps[i]);
+    for (p, bytes) in before {
+        match std::fs::read(p) {
+            Ok(b) if &b == bytes => {}
+            Err(_) if step_of(p).is_some_and(|s| s < oldest_kept) => {}
+            _ => return Err(format!("{} was lost or rewritten", p.display())),
+        }
+    }
+    Ok(())
 }
 
 /// The kill soak: `kill -9` at seeded moments across every stage, training included (every
 /// third kill right after the run's next checkpoint), and again during the resumes (one to
-/// three kills per run), then a last resume. After
-/// every kill, each file that had been finished before it is still there, byte for byte;
-/// every run ends with exactly the parameters of an uninterrupted one (1 thread). CI
-/// makes 15 kills; `SANERF_SOAK_KILLS=100` (tools/kill_soak.sh) makes the long soak.
+/// three kills per run), then a last resume. The runs keep their newest two checkpoints
+/// (`metrics.keep_checkpoints`). After every kill, each file that had been finished before
+/// it is still there, byte for byte, unless it is a checkpoint older than the newest two;
+/// every run ends with exactly the parameters of an uninterrupted one (1 thread), and with
+/// only its two newest checkpoints. CI makes 15 kills; `SANERF_SOAK_KILLS=100`
+/// (tools/kill_soak.sh) makes the long soak.
 #[test]
 fn kill_9_during_training_then_resume_ends_equal() {
     let kills: usize = std::env::var("SANERF_SOAK_KILLS")
@@ -396,7 +430,10 @@ fn kill_9_during_training_then_resume_ends_equal() {
         "run.steps=10",
         "--set",
         "metrics.checkpoint_every=2",
+        "--set",
+        "metrics.keep_checkpoints=2",
     ];
+    let keep = 2;
     let reference = dir.join("reference");
     let t0 = std::time::Instant::now();
     ok(run_threads(1, &reference, &extra));
@@ -427,12 +464,12 @@ fn kill_9_during_training_then_resume_ends_equal() {
         for _ in 0..rounds.min(kills - done) {
             let mut child = smoke_command(1, &rd, &args_for(&rd)).spawn().unwrap();
             let u = next();
-            let have = checkpoints(&rd);
-            if done % 3 == 1 && have < 5 {
+            let have = newest_checkpoint(&rd);
+            if done % 3 == 1 && have < 10 {
                 // Every third kill waits for the next checkpoint rather than a moment: moments
                 // drawn from the reference run's time miss training when the load changes.
                 let t = std::time::Instant::now();
-                while checkpoints(&rd) <= have
+                while newest_checkpoint(&rd) <= have
                     && child.try_wait().unwrap().is_none()
                     && t.elapsed() < full * 10
                 {
@@ -445,35 +482,27 @@ fn kill_9_during_training_then_resume_ends_equal() {
             let _ = child.kill();
             let _ = child.wait();
             done += 1;
-            let kept = finished_files(&rd);
-            for (p, bytes) in &before {
-                let now = kept.iter().find(|(q, _)| q == p);
-                assert!(
-                    now.is_some_and(|(_, b)| b == bytes),
-                    "trial {trial}: finished {} was lost or rewritten by the kill",
-                    p.display()
-                );
+            // Every file under its final name is complete.
+            finished_files(&rd);
+            if let Err(e) = kept_or_pruned(&before, &rd, keep) {
+                panic!("trial {trial}: the kill: {e}");
             }
-            match checkpoints(&rd) {
+            match newest_checkpoint(&rd) {
                 0 => before_training += 1,
-                5 => after += 1,
+                10 => after += 1,
                 _ => in_training += 1,
             }
         }
         let before = finished_files(&rd);
         ok(run_threads(1, &rd, &args_for(&rd)));
-        for (p, bytes) in &before {
-            assert_eq!(
-                &std::fs::read(p).unwrap(),
-                bytes,
-                "trial {trial}: {} was rewritten by the resume",
-                p.display()
-            );
+        if let Err(e) = kept_or_pruned(&before, &rd, keep) {
+            panic!("trial {trial}: the resume: {e}");
         }
         assert!(
             state(&rd, 10) == want,
             "trial {trial}: the resumed run ends differently"
         );
+        assert_eq!(checkpoint_steps(&rd), [8, 10], "trial {trial}");
         trial += 1;
     }
     eprintln!(

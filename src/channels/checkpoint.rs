@@ -30,6 +30,59 @@ pub fn checkpoint_name(step: u64) -> String {
     format!("ckpt/step_{step:06}.mcap")
 }
 
+/// The checkpoints in the folder `ckpt_dir` (`step_N.mcap`, under their final names), oldest
+/// step first; empty when the folder is missing. Sorted by the step's number, not its name,
+/// so step 1000000 comes after step 999999.
+pub fn checkpoint_files(ckpt_dir: &Path) -> Vec<(u64, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(ckpt_dir) else {
+        return Vec::new();
+    };
+    let mut files: Vec<(u64, PathBuf)> = entries
+        .filter_map(|e| {
+            let path = e.ok()?.path();
+            let step = path
+                .file_name()?
+                .to_str()?
+                .strip_prefix("step_")?
+                .strip_suffix(".mcap")?
+                .parse()
+                .ok()?;
+            Some((step, path))
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+/// Removes the checkpoints of `ckpt_dir` older than step `step` beyond the newest `keep`
+/// at or below it (`keep` 0 keeps every one); returns the removed files. Checkpoints above
+/// `step` (an earlier training's in the same folder) are left alone.
+///
+/// # Errors
+/// When a removal fails; the files before it are removed.
+pub fn prune_checkpoints(
+    ckpt_dir: &Path,
+    step: u64,
+    keep: usize,
+) -> Result<Vec<PathBuf>, LogError> {
+    if keep == 0 {
+        return Ok(Vec::new());
+    }
+    let mut older: Vec<PathBuf> = checkpoint_files(ckpt_dir)
+        .into_iter()
+        .filter(|(s, _)| *s <= step)
+        .map(|(_, p)| p)
+        .collect();
+    older.truncate(older.len().saturating_sub(keep));
+    for p in &older {
+        std::fs::remove_file(p).map_err(|source| LogError::Io {
+            path: p.clone(),
+            source,
+        })?;
+    }
+    Ok(older)
+}
+
 /// Writes `tensors` to `path` atomically: `<path>.tmp`, fsync, rename, fsync of the folder.
 ///
 /// # Errors
@@ -188,6 +241,32 @@ mod tests {
         let bytes = std::fs::read(&path)?;
         std::fs::write(&path, &bytes[..bytes.len() / 2])?;
         assert!(read_checkpoint(&path).is_err());
+        std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+
+    #[test]
+    fn pruning_keeps_the_newest_by_step_number() -> Result<(), Box<dyn std::error::Error>> {
+        let dir = std::env::temp_dir().join(format!("sanerf-prune-{}", std::process::id()));
+        let ckpt = dir.join("ckpt");
+        std::fs::create_dir_all(&ckpt)?;
+        for step in [3, 999_999, 1_000_000, 6, 9, 12] {
+            std::fs::write(dir.join(checkpoint_name(step)), b"x")?;
+        }
+        // Neither a file being written nor another file is a checkpoint.
+        std::fs::write(ckpt.join("step_000015.mcap.tmp"), b"x")?;
+        std::fs::write(ckpt.join("notes.mcap"), b"x")?;
+        let steps = |d: &Path| -> Vec<u64> { checkpoint_files(d).iter().map(|c| c.0).collect() };
+        assert_eq!(steps(&ckpt), [3, 6, 9, 12, 999_999, 1_000_000]);
+        assert!(prune_checkpoints(&ckpt, 12, 0)?.is_empty());
+        // The newest two at or below step 12 stay, and so do the later ones.
+        let removed = prune_checkpoints(&ckpt, 12, 2)?;
+        assert_eq!(removed.len(), 2, "{removed:?}");
+        assert_eq!(steps(&ckpt), [9, 12, 999_999, 1_000_000]);
+        assert!(ckpt.join("step_000015.mcap.tmp").exists() && ckpt.join("notes.mcap").exists());
+        prune_checkpoints(&ckpt, 1_000_000, 1)?;
+        assert_eq!(steps(&ckpt), [1_000_000]);
+        assert!(checkpoint_files(&dir.join("missing")).is_empty());
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }

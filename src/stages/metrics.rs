@@ -24,7 +24,7 @@ use super::training::{
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
 use crate::channels::proto::{CameraErrors, Scalar};
-use crate::channels::{McapLog, Tensor, checkpoint_name, write_checkpoint};
+use crate::channels::{McapLog, Tensor, checkpoint_name, prune_checkpoints, write_checkpoint};
 use crate::geom::affine_f64;
 use crate::geom::code_ate::ate_sanerf_code;
 use crate::geom::sim3::{path_extent, pose_errors, rotation_angle_deg};
@@ -41,6 +41,9 @@ pub struct MetricsConfig {
     pub every: u64,
     /// Write a checkpoint every this many steps (and at the last step).
     pub checkpoint_every: u64,
+    /// Keep this many of the newest checkpoints, removing older ones as new ones are
+    /// written (0 keeps every one). A fern checkpoint is about 70 MB.
+    pub keep_checkpoints: usize,
     /// Render the test views for PSNR and SSIM.
     pub test_views: bool,
 }
@@ -50,6 +53,7 @@ impl Default for MetricsConfig {
         Self {
             every: 100,
             checkpoint_every: 500,
+            keep_checkpoints: 3,
             test_views: true,
         }
     }
@@ -378,6 +382,16 @@ fn metrics_system(
     {
         let name = save_checkpoint(&dir, &trainer.0, &ckpt_hash.0)?;
         log.writer()?.mark(&name, step.0 + 1)?;
+        // Only once the stage's mark names the new checkpoint; a failure costs disk, not
+        // the run.
+        match prune_checkpoints(&dir.join("ckpt"), trainer.0.step, cfg.keep_checkpoints) {
+            Ok(removed) => {
+                for p in removed {
+                    log::debug!("removed the older checkpoint {}", p.display());
+                }
+            }
+            Err(e) => log::warn!("{e}; older checkpoints are kept"),
+        }
     }
     Ok(())
 }

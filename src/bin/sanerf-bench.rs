@@ -12,6 +12,9 @@
 //!   `SANERF_SCALAR=1` runs every layer as im2col + GEMM instead of the direct kernels.
 //! - `hash-grid`: the hash encoding's kernels alone, forward and fused backward, on points
 //!   along rays; `SANERF_SCALAR=1` runs the scalar kernels instead of the SIMD ones.
+//! - `empty-space RUN`: how much of a trained run's coarse sampling lies in empty or hidden
+//!   space, per sample and in occupancy grids of the field's density (what a grid that skips
+//!   empty cells could save).
 
 use std::time::Instant;
 
@@ -26,9 +29,13 @@ use sanerf::nn::hash_grid::{HashGrid, HashGridConfig};
 use sanerf::nn::layers::relu;
 use sanerf::nn::pose_net::PoseNet;
 use sanerf::render::batch::{Fields, Sampling, render, render_backward, render_for_backward};
+use sanerf::render::occupancy::{OccupancyGrid, Sparsity, sparsity};
 use sanerf::rng::SplitMix64;
+use sanerf::runner::load_run;
+use sanerf::stages::render::fields;
+use sanerf::train::eval::render_pixels;
 use sanerf::train::loss::{LossWeights, sanerf_loss};
-use sanerf::train::state::pose_net_params;
+use sanerf::train::state::{current_poses, pose_net_params};
 
 const W: u32 = 504;
 const H: u32 = 378;
@@ -107,6 +114,26 @@ enum Bench {
         /// Measured repetitions; the median is reported.
         #[arg(long, default_value_t = 5)]
         reps: usize,
+    },
+    /// The share of a trained run's coarse samples in empty or hidden space: per sample (its
+    /// opacity, the transmittance before it) and per cell of occupancy grids of the field's
+    /// density, on the rays of every `--views-every`-th training view (newest checkpoint).
+    EmptySpace {
+        /// The run folder.
+        run: std::path::PathBuf,
+        /// Every this many pixels in x and y.
+        #[arg(long, default_value_t = 6)]
+        stride: usize,
+        /// Every this many views.
+        #[arg(long, default_value_t = 4)]
+        views_every: usize,
+        /// A sample is empty below this opacity, hidden below this transmittance; a grid's
+        /// cell is empty where its density gives less opacity over the median coarse interval.
+        #[arg(long, default_value_t = 1e-3)]
+        threshold: f32,
+        /// Probe points per grid cell (the cell's density is their largest).
+        #[arg(long, default_value_t = 4)]
+        probes: usize,
     },
 }
 
@@ -491,6 +518,83 @@ fn ray_points(rays: usize, samples: usize, rng: &mut SplitMix64) -> Vec<Vec3> {
     out
 }
 
+fn bench_empty_space(
+    run_dir: &std::path::Path,
+    stride: usize,
+    views_every: usize,
+    threshold: f32,
+    probes: usize,
+) -> Result<serde_json::Value, String> {
+    if !(threshold > 0.0 && threshold < 1.0) {
+        return Err(format!("--threshold {threshold}: not in (0, 1)"));
+    }
+    let run = load_run(run_dir).map_err(|e| sanerf::runner::error_chain(&e))?;
+    let s = &run.setup.setup;
+    let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
+    let field = fields(&run.state);
+    let poses = current_poses(&run.state, s);
+    let mut total = Sparsity::default();
+    let (mut points, mut deltas) = (Vec::new(), Vec::new());
+    let views: Vec<usize> = (0..s.images.len())
+        .filter(|&k| !s.is_test[k] && poses[k].is_some())
+        .step_by(views_every)
+        .collect();
+    for &k in &views {
+        let (cam, pose) = (&s.cameras[k], poses[k].unwrap_or_default());
+        let pixels: Vec<[f32; 2]> = (0..cam.height as usize)
+            .step_by(stride)
+            .flat_map(|y| {
+                (0..cam.width as usize)
+                    .step_by(stride)
+                    .map(move |x| [x as f32, y as f32])
+            })
+            .collect();
+        let renders = render_pixels(field, cam, &pose, &pixels, &s.space, sampling);
+        for (r, p) in renders.iter().zip(&pixels) {
+            let ray = s.space.warp(ray_from_pixel(cam, &pose, p[0], p[1]));
+            total += sparsity(&r.coarse, threshold, threshold);
+            points.extend(r.coarse.t.iter().map(|t| ray.origin + ray.direction * *t));
+            deltas.extend_from_slice(&r.coarse.delta);
+        }
+    }
+    if points.is_empty() {
+        return Err(format!(
+            "{}: no training view with a pose",
+            run_dir.display()
+        ));
+    }
+    let lo = points.iter().fold(Vec3::splat(f32::MAX), |a, p| a.min(*p));
+    let hi = points.iter().fold(Vec3::splat(f32::MIN), |a, p| a.max(*p));
+    let sigma =
+        -(1.0 - threshold).ln() / median(deltas.iter().map(|d| f64::from(*d)).collect()) as f32;
+    let share = |n: usize| round(n as f64 / total.samples as f64, 4);
+    let grids: Vec<serde_json::Value> = [32, 64, 128]
+        .into_iter()
+        .map(|res| {
+            let grid = OccupancyGrid::from_field(field.coarse, (lo, hi), res, probes, 0);
+            let inside = points.iter().filter(|p| grid.occupied(**p, sigma)).count();
+            serde_json::json!({
+                "res": res,
+                "cells_occupied": round(grid.occupied_fraction(sigma), 4),
+                "samples_in_occupied_cells": share(inside),
+            })
+        })
+        .collect();
+    Ok(serde_json::json!({
+        "bench": "empty_space",
+        "run": run_dir.display().to_string(),
+        "step": run.state.step,
+        "views": views.len(),
+        "coarse_samples": total.samples,
+        "transparent": share(total.transparent),
+        "occluded": share(total.occluded),
+        "transparent_or_occluded": share(total.either),
+        "grid_sigma_threshold": round(f64::from(sigma), 4),
+        "box": [lo.to_array(), hi.to_array()],
+        "grids": grids,
+    }))
+}
+
 fn bench_hash_grid(
     rays: usize,
     samples: usize,
@@ -579,6 +683,19 @@ fn main() -> std::process::ExitCode {
             log2_table,
             reps,
         } => bench_hash_grid(rays, samples, log2_table, reps.max(1)),
+        Bench::EmptySpace {
+            run,
+            stride,
+            views_every,
+            threshold,
+            probes,
+        } => bench_empty_space(
+            &run,
+            stride.max(1),
+            views_every.max(1),
+            threshold,
+            probes.max(1),
+        ),
     };
     match result {
         Ok(v) => {

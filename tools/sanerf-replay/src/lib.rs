@@ -6,6 +6,7 @@
 //! | topic / schema | Rerun entity | archetype |
 //! |---|---|---|
 //! | every stage file | its topics, as Rerun's MCAP importer maps them | Image, Pinhole, ... |
+//! | `/render/keypoints3d`, `/render/camNN/rgb`, `/pose_net/trajectory`, `/metrics/poses`, `/pipeline/log` | their topics (the importer's) | `Points3D`, `Image`, `InstancePoses3D`, `InstancePoses3D`, `TextLog` |
 //! | `sanerf.Scalar` on `/<stage>/<name>` | `scalars/<stage>/<name>` | `Scalars`, on the `step` timeline |
 //! | `/ingest/camNN/image` + `calibration` | `world/reference/camNN` (+ `/image`) | `Transform3D` (reference pose), `Pinhole`, `Image` |
 //! | `/sift_triplets/camNN/features` | `world/reference/camNN/image/keypoints` | `Points2D` (radius = scale) |
@@ -14,7 +15,8 @@
 //! | `/sift_triplets/pairs` | `sift_triplets/pair_matrix` | `Image` (L16): verified matches of each pair |
 //! | `/reference_frame/selection` | `reference_frame/hops` | `Scalars` per frame index, on the `frame` timeline |
 //!
-//! Crashed (truncated) stage files are read up to their first damaged record.
+//! A training segment is read up to its last checkpoint mark; crashed (truncated) stage files
+//! up to their first damaged record.
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +24,7 @@ use prost::Message as _;
 use sanerf::channels::proto::{
     ImageManifest, PairMatches, ReferenceSelection, Scalar, SiftFeatures, TripletMatches,
 };
-use sanerf::channels::{OwnedMessage, scan};
+use sanerf::channels::{OwnedMessage, Scan, scan, scan_marks};
 
 /// What a replay logged, for the report and the tests.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -74,7 +76,7 @@ pub fn replay(
         if native {
             rec.log_file_from_path(&path, None, false)?;
         }
-        scans.push(scan(&bytes));
+        scans.push(read(&bytes));
     }
     // The reference frame (a later file) picks the triplets to draw.
     let reference = scans
@@ -91,6 +93,17 @@ pub fn replay(
         log_messages(rec, &s.messages, reference, &mut summary)?;
     }
     Ok(summary)
+}
+
+/// A stage file's messages: a training segment's up to its last checkpoint mark (it holds one
+/// at every checkpoint), else up to the first StageEnd or, without one, every message read.
+fn read(bytes: &[u8]) -> Scan {
+    let marked = scan_marks(bytes);
+    if marked.end.is_some() {
+        marked
+    } else {
+        scan(bytes)
+    }
 }
 
 fn log_messages(
@@ -116,7 +129,9 @@ fn log_messages(
                 )?;
                 summary.scalars += 1;
             }
-            "foxglove.RawImage" => {
+            // The photographs, under their cameras; training's renders (at the current poses,
+            // smaller) stay on their own topics, as the importer maps them.
+            "foxglove.RawImage" if m.topic.starts_with("/ingest/") => {
                 let img = foxglove::messages::RawImage::decode(m.data.as_slice())?;
                 if img.encoding != "rgb8" {
                     continue;

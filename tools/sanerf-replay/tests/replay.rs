@@ -12,7 +12,8 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// Runs the smoke pipeline's ingest into a fresh run folder with the library.
+/// Runs the smoke pipeline (preprocessing and 6 training steps) into a fresh run folder with
+/// the library.
 fn smoke_run(dir: &Path) -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let pipeline = sanerf::config::Pipeline::load(&root.join("pipelines/smoke.toml"), &[]).unwrap();
@@ -36,12 +37,18 @@ fn replays_a_run_into_an_rrd() {
     let summary = sanerf_replay::replay(&rec, &run_dir, true).unwrap();
     rec.flush_blocking().unwrap();
     drop(rec);
-    assert_eq!(summary.files, 3, "ingest, sift_triplets, reference_frame");
+    assert_eq!(
+        summary.files, 4,
+        "ingest, sift_triplets, reference_frame, the training segment"
+    );
     assert_eq!(summary.damaged, 0);
+    // The photographs only: training's renders are not camera images.
     assert_eq!(summary.images, 20, "{summary:?}");
     assert_eq!(summary.pinholes, 20, "{summary:?}");
-    // Three stage durations, and the hops of the 20 frames.
-    assert_eq!(summary.scalars, 3 + 20, "{summary:?}");
+    // Four stage durations; the four loss terms of each of the 6 steps and the nine metrics of
+    // each of the 3 evaluations (steps 0, 3, 5: all of them, not only those before the first
+    // checkpoint's mark); the hops of the 20 frames.
+    assert_eq!(summary.scalars, 4 + 4 * 6 + 9 * 3 + 20, "{summary:?}");
     assert_eq!(summary.keypoint_sets, 20, "{summary:?}");
     assert!(summary.match_sets > 20, "{summary:?}");
     assert!(summary.triplet_sets > 0, "{summary:?}");

@@ -136,6 +136,14 @@ fn bad_configs_fail_cleanly() {
             ),
         ),
         c(
+            "a negative number of checkpoints to keep",
+            "metrics.keep_checkpoints".into(),
+            args(
+                good.display().to_string(),
+                &["--set", "metrics.keep_checkpoints=-1"],
+            ),
+        ),
+        c(
             "zero time budget",
             "run.max_minutes".into(),
             args(good.display().to_string(), &["--set", "run.max_minutes=0"]),

@@ -11,7 +11,7 @@ use std::process::Output;
 
 use common::{sanerf_run, temp_dir};
 use sanerf::channels::messages::read_point_cloud;
-use sanerf::channels::{checkpoint_files, read_stage_file};
+use sanerf::channels::{checkpoint_files, checkpoint_step, read_stage_file};
 use sanerf::stages::Stage;
 use sanerf::stages::metrics::load_checkpoint;
 use sanerf::train::state::TrainState;
@@ -385,16 +385,6 @@ fn newest_checkpoint(rd: &Path) -> u64 {
     checkpoint_steps(rd).last().copied().unwrap_or(0)
 }
 
-/// The step in a checkpoint's file name (`step_N.mcap`).
-fn step_of(p: &Path) -> Option<u64> {
-    p.file_name()?
-        .to_str()?
-        .strip_prefix("step_")?
-        .strip_suffix(".mcap")?
-        .parse()
-        .ok()
-}
-
 /// Whether every file of `before` is still there byte for byte, or is a checkpoint that the
 /// run may have removed: older than the newest `keep` of `rd`.
 fn kept_or_pruned(before: &[(PathBuf, Vec<u8>)], rd: &Path, keep: usize) -> Result<(), String> {
@@ -403,7 +393,7 @@ fn kept_or_pruned(before: &[(PathBuf, Vec<u8>)], rd: &Path, keep: usize) -> Resu
     for (p, bytes) in before {
         match std::fs::read(p) {
             Ok(b) if &b == bytes => {}
-            Err(_) if step_of(p).is_some_and(|s| s < oldest_kept) => {}
+            Err(_) if checkpoint_step(p).is_some_and(|s| s < oldest_kept) => {}
             _ => return Err(format!("{} was lost or rewritten", p.display())),
         }
     }

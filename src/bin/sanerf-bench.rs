@@ -33,7 +33,6 @@ use sanerf::render::occupancy::{OccupancyGrid, Sparsity, sparsity};
 use sanerf::rng::SplitMix64;
 use sanerf::runner::load_run;
 use sanerf::stages::render::fields;
-use sanerf::train::eval::render_pixels;
 use sanerf::train::loss::{LossWeights, sanerf_loss};
 use sanerf::train::state::{current_poses, pose_net_params};
 
@@ -549,9 +548,15 @@ fn bench_empty_space(
                     .map(move |x| [x as f32, y as f32])
             })
             .collect();
-        let renders = render_pixels(field, cam, &pose, &pixels, &s.space, sampling);
-        for (r, p) in renders.iter().zip(&pixels) {
-            let ray = s.space.warp(ray_from_pixel(cam, &pose, p[0], p[1]));
+        let rays: Vec<Ray> = pixels
+            .iter()
+            .map(|p| s.space.warp(ray_from_pixel(cam, &pose, p[0], p[1])))
+            .collect();
+        let unjittered = Sampling {
+            perturb: false,
+            ..sampling
+        };
+        for (r, ray) in render(field, &rays, unjittered, 0).iter().zip(&rays) {
             total += sparsity(&r.coarse, threshold, threshold);
             points.extend(r.coarse.t.iter().map(|t| ray.origin + ray.direction * *t));
             deltas.extend_from_slice(&r.coarse.delta);

@@ -30,6 +30,17 @@ pub fn checkpoint_name(step: u64) -> String {
     format!("ckpt/step_{step:06}.mcap")
 }
 
+/// The step in a checkpoint's file name (`step_N.mcap`, as [`checkpoint_name`] writes it);
+/// `None` for any other file.
+pub fn checkpoint_step(path: &Path) -> Option<u64> {
+    path.file_name()?
+        .to_str()?
+        .strip_prefix("step_")?
+        .strip_suffix(".mcap")?
+        .parse()
+        .ok()
+}
+
 /// The checkpoints in the folder `ckpt_dir` (`step_N.mcap`, under their final names), oldest
 /// step first; empty when the folder is missing. Sorted by the step's number, not its name,
 /// so step 1000000 comes after step 999999.
@@ -40,14 +51,7 @@ pub fn checkpoint_files(ckpt_dir: &Path) -> Vec<(u64, PathBuf)> {
     let mut files: Vec<(u64, PathBuf)> = entries
         .filter_map(|e| {
             let path = e.ok()?.path();
-            let step = path
-                .file_name()?
-                .to_str()?
-                .strip_prefix("step_")?
-                .strip_suffix(".mcap")?
-                .parse()
-                .ok()?;
-            Some((step, path))
+            Some((checkpoint_step(&path)?, path))
         })
         .collect();
     files.sort();

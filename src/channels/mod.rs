@@ -15,7 +15,8 @@ mod writer;
 use std::borrow::Cow;
 
 pub use checkpoint::{
-    Tensor, checkpoint_files, checkpoint_name, prune_checkpoints, read_checkpoint, write_checkpoint,
+    Tensor, checkpoint_files, checkpoint_name, checkpoint_step, prune_checkpoints, read_checkpoint,
+    write_checkpoint,
 };
 pub use reader::{
     OwnedMessage, ReadError, Scan, StageRecord, read_stage, read_stage_file, scan, scan_marks,

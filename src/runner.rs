@@ -303,6 +303,11 @@ fn checkpoint_hash(pipeline: &Pipeline, meta: &RunMetadata) -> String {
         "ray_space": [f.ray_batch.ndc.to_string(), f.ray_batch.near.to_string(), f.ray_batch.far.to_string()],
         "seed": f.run.seed,
     });
+    let mut shape = shape;
+    if f.render.proposal {
+        // Only when on, so that the hashes of earlier runs' checkpoints still match.
+        shape["proposal"] = serde_json::json!(f.render.proposal_config());
+    }
     crate::config::sha256_hex(shape.to_string().as_bytes())
 }
 

@@ -39,7 +39,6 @@ use common::{run_ok, temp_dir};
 use sanerf::geom::affine_f64;
 use sanerf::geom::sim3::{path_extent, rotation_angle_deg, trajectory_error};
 use sanerf::runner::load_run;
-use sanerf::stages::render::fields;
 use sanerf::synth::{Scene, SceneSpec};
 use sanerf::train::register::register_unposed;
 use sanerf::train::state::current_poses;
@@ -160,7 +159,12 @@ fn registration_errors(run: &Path) -> (f64, f64) {
     for k in (0..trained.len()).filter(|k| *k != setup.reference) {
         let mut poses = trained.clone();
         poses[k] = None;
-        let out = register_unposed(fields(&loaded.state), setup, sampling, &mut poses);
+        let out = register_unposed(
+            loaded.pipeline.file.render.fields(&loaded.state),
+            setup,
+            sampling,
+            &mut poses,
+        );
         let (frame, result) = &out[0];
         let r = result
             .as_ref()

@@ -142,13 +142,38 @@ use prost::Message as _;
 
 #[test]
 fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {
-    let dir = temp_dir("train_resume");
+    resume_equal("train_resume", &[]);
+}
+
+/// The same with a proposal field (`render.proposal`): the checkpoint holds it beside the
+/// field, with its Adam state, and it moves.
+#[test]
+fn with_a_proposal_field_resumed_training_equals_an_uninterrupted_run() {
+    let on = ["--set", "render.proposal=true"];
+    let whole = resume_equal("train_resume_proposal", &on);
+    let (start, end) = (state(&whole, 3), state(&whole, 6));
+    let proposal = start.coarse.grid.as_ref().map(|g| g.config.levels);
+    assert_eq!(proposal, Some(5), "the proposal field's encoding");
+    assert!(end.fine.is_some(), "the field beside the proposal field");
+    assert!(
+        start.coarse != end.coarse,
+        "the proposal field did not move"
+    );
+}
+
+/// Runs the smoke pipeline whole, split at step 3 and resumed, and on two threads, with
+/// `extra` arguments; the three end equal. The whole run's folder.
+fn resume_equal(name: &str, extra: &[&str]) -> PathBuf {
+    let dir = temp_dir(name);
+    let with = |more: &[&'static str]| -> Vec<&str> {
+        extra.iter().copied().chain(more.iter().copied()).collect()
+    };
     let whole = dir.join("whole");
-    ok(run_threads(1, &whole, &[]));
+    ok(run_threads(1, &whole, extra));
     let split = dir.join("split");
-    ok(run_threads(1, &split, &["--set", "run.steps=3"]));
+    ok(run_threads(1, &split, &with(&["--set", "run.steps=3"])));
     assert_eq!(state(&split, 3).step, 3);
-    ok(run_threads(1, &split, &["--resume"]));
+    ok(run_threads(1, &split, &with(&["--resume"])));
     assert!(
         split.join("03_train.seg001.mcap").exists(),
         "the resume writes a new segment"
@@ -158,11 +183,12 @@ fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {
         "a resumed run differs from an uninterrupted one"
     );
     let two = dir.join("two_threads");
-    ok(run_threads(2, &two, &[]));
+    ok(run_threads(2, &two, extra));
     assert!(
         state(&whole, 6) == state(&two, 6),
         "1 and 2 threads give different parameters"
     );
+    whole
 }
 
 /// The same with an epipolar polish at step 3, the step the split run resumes at, for

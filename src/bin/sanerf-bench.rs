@@ -32,7 +32,7 @@ use sanerf::render::batch::{Fields, Sampling, render, render_backward, render_fo
 use sanerf::render::occupancy::{OccupancyGrid, Sparsity, sparsity};
 use sanerf::rng::SplitMix64;
 use sanerf::runner::load_run;
-use sanerf::stages::render::fields;
+use sanerf::stages::render::RenderConfig;
 use sanerf::train::loss::{LossWeights, sanerf_loss};
 use sanerf::train::state::{current_poses, pose_net_params};
 
@@ -80,6 +80,11 @@ enum Bench {
         /// reference: 19).
         #[arg(long, default_value_t = 19)]
         log2_table: u32,
+        /// A proposal field (`render.proposal`'s default shape) renders the `n_coarse`
+        /// samples and the field only the `n_fine` drawn from its weights; the loss adds the
+        /// interlevel term (weight 1) and drops the coarse pass's L_pr and L_3D.
+        #[arg(long)]
+        proposal: bool,
     },
     /// The pose net's forward pass and training step on a 9 x H x W triplet.
     PoseNet {
@@ -168,6 +173,16 @@ struct Model {
     coarse_adam: Vec<Adam>,
     fine_adam: Vec<Adam>,
     poses: Vec<Pose6>,
+    proposal: bool,
+}
+
+impl Model {
+    fn fields(&self) -> Fields<'_> {
+        match &self.fine {
+            Some(main) if self.proposal => Fields::with_proposal(&self.coarse, main),
+            fine => Fields::new(&self.coarse, fine.as_ref()),
+        }
+    }
 }
 
 fn train_step(
@@ -205,14 +220,18 @@ fn train_step(
     let keypoints: Vec<[usize; 3]> = (0..batch / 3)
         .map(|k| [3 * k, 3 * k + 1, 3 * k + 2])
         .collect();
-    let fields = Fields::new(&m.coarse, m.fine.as_ref());
+    let fields = m.fields();
     let seed = rng.next_u64();
     let renders = render_for_backward(fields, &rays, s, seed);
     let (terms, grads) = sanerf_loss(
         &renders,
         &target,
         &keypoints,
-        LossWeights { alpha: 1.0, beta },
+        LossWeights {
+            alpha: 1.0,
+            beta,
+            proposal: m.proposal.then_some(1.0),
+        },
     );
     let g = render_backward(fields, &rays, &renders, &grads);
     // Poses: NDC back to world rays, then each camera's six parameters.
@@ -271,6 +290,7 @@ fn bench_train_step(
     beta: f32,
     with_render: bool,
     log2_table: u32,
+    proposal: bool,
 ) -> Result<serde_json::Value, String> {
     let kind = match field {
         "mlp" => FieldKind::Mlp,
@@ -284,8 +304,17 @@ fn bench_train_step(
     cfg.hash.log2_table = log2_table;
     let mut rng = SplitMix64::new(1);
     let mut uniform = || rng.unit();
-    let mut coarse = Field::new(cfg, &mut uniform);
-    let mut fine = (kind == FieldKind::Mlp).then(|| Field::new(cfg, &mut uniform));
+    let first = if proposal {
+        RenderConfig {
+            proposal: true,
+            ..RenderConfig::default()
+        }
+        .proposal_config()
+    } else {
+        cfg
+    };
+    let mut coarse = Field::new(first, &mut uniform);
+    let mut fine = (kind == FieldKind::Mlp || proposal).then(|| Field::new(cfg, &mut uniform));
     let adam = AdamConfig::default();
     let coarse_adam = coarse
         .params_mut()
@@ -311,6 +340,7 @@ fn bench_train_step(
         coarse_adam,
         fine_adam,
         poses,
+        proposal,
     };
     let cam = Pinhole::centred(FOCAL, W, H);
     let s = Sampling {
@@ -346,9 +376,15 @@ fn bench_train_step(
         "batch": batch,
         "threads": threads,
         "n_coarse": n_coarse,
-        "n_fine_evaluated": n_coarse + n_fine,
-        // A shared field (hashgrid) reuses the coarse samples' values in the fine pass.
-        "field_evaluations_per_ray": if m.fine.is_none() { n_coarse + n_fine } else { 2 * n_coarse + n_fine },
+        "n_fine_evaluated": if proposal { n_fine } else { n_coarse + n_fine },
+        // A shared field (hashgrid) reuses the coarse samples' values in the fine pass; with
+        // a proposal field, the field evaluates the fine samples alone.
+        "field_evaluations_per_ray": match (m.fine.is_none(), proposal) {
+            (true, _) => n_coarse + n_fine,
+            (false, true) => n_fine,
+            (false, false) => 2 * n_coarse + n_fine,
+        },
+        "proposal": proposal,
         "steps": steps,
         "step_s_median": round(med, 4),
         "step_s_min": round(times.iter().copied().fold(f64::INFINITY, f64::min), 4),
@@ -361,7 +397,7 @@ fn bench_train_step(
     if with_render {
         let mut rtimes = Vec::new();
         let mut rcpus = Vec::new();
-        let fields = Fields::new(&m.coarse, m.fine.as_ref());
+        let fields = m.fields();
         let mut r = SplitMix64::new(4);
         let rays: Vec<Ray> = (0..batch)
             .map(|_| {
@@ -530,7 +566,7 @@ fn bench_empty_space(
     let run = load_run(run_dir).map_err(|e| sanerf::runner::error_chain(&e))?;
     let s = &run.setup.setup;
     let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
-    let field = fields(&run.state);
+    let field = run.pipeline.file.render.fields(&run.state);
     let poses = current_poses(&run.state, s);
     let mut total = Sparsity::default();
     let (mut points, mut deltas) = (Vec::new(), Vec::new());
@@ -665,6 +701,7 @@ fn main() -> std::process::ExitCode {
             beta,
             render,
             log2_table,
+            proposal,
         } => bench_train_step(
             &field,
             batch,
@@ -674,6 +711,7 @@ fn main() -> std::process::ExitCode {
             beta,
             render,
             log2_table,
+            proposal,
         ),
         Bench::PoseNet {
             threads,

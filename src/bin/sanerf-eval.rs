@@ -16,7 +16,6 @@ use sanerf::geom::sim3::{anchored_rotation_error, path_extent, pose_errors};
 use sanerf::metrics::{ImageF, psnr, ssim};
 use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
-use sanerf::stages::render::fields;
 use sanerf::train::eval::render_view;
 use sanerf::train::refine::{RefineConfig, refine_pose};
 use sanerf::train::register::poses_with_registration;
@@ -237,7 +236,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     let (refs, reference) = reference_poses(&run, args.reference.as_deref())?;
     let s = &run.setup.setup;
     let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
-    let field = fields(&run.state);
+    let field = run.pipeline.file.render.fields(&run.state);
     let poses = poses_with_registration(&run.state, field, s, sampling);
     let matched = poses
         .iter()

@@ -12,7 +12,6 @@ use sanerf::formats::export::{View, colmap_text, llff_poses_bounds, transforms_j
 use sanerf::geom::sim3::umeyama;
 use sanerf::runner::load_run;
 use sanerf::stages::ingest::ReferencePoses;
-use sanerf::stages::render::fields;
 use sanerf::train::register::poses_with_registration;
 
 /// Export formats.
@@ -67,7 +66,12 @@ fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 fn export(args: &Args) -> anyhow::Result<PathBuf> {
     let run = load_run(&args.run)?;
     let sampling = run.pipeline.file.render.sampling(run.setup.t_range, false);
-    let poses = poses_with_registration(&run.state, fields(&run.state), &run.setup.setup, sampling);
+    let poses = poses_with_registration(
+        &run.state,
+        run.pipeline.file.render.fields(&run.state),
+        &run.setup.setup,
+        sampling,
+    );
     let cams = &run.setup.setup.cameras;
     let mut views: Vec<View> = Vec::new();
     let mut indices = Vec::new();

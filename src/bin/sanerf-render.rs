@@ -15,7 +15,6 @@ use sanerf::metrics::{ImageF, psnr};
 use sanerf::runner::{load_run, progress_bar, tool_main};
 use sanerf::stages::Stage;
 use sanerf::stages::metrics::poses_in_frame;
-use sanerf::stages::render::fields;
 use sanerf::train::eval::render_view;
 use sanerf::train::register::poses_with_registration;
 
@@ -94,7 +93,7 @@ fn render(args: &Args) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
     let f = &run.pipeline.file;
     let sampling = f.render.sampling(run.setup.t_range, false);
-    let field = fields(&run.state);
+    let field = run.pipeline.file.render.fields(&run.state);
     let poses = poses_with_registration(&run.state, field, s, sampling);
     let meta = RunMetadata {
         config_toml: run.pipeline.to_toml(),

@@ -123,6 +123,8 @@ pub enum Wanted {
     /// from [`Field::accumulate_with_points`], with the table's gradient, from one lookup of
     /// each sample's corners.
     Deferred,
+    /// The parameters' gradients alone (a proposal field, whose loss does not reach the poses).
+    Params,
 }
 
 const SKIP_AFTER: usize = 4;
@@ -398,6 +400,7 @@ impl Field {
         }
         d_enc.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
         let d_points = match &self.grid {
+            _ if wanted == Wanted::Params => Vec::new(),
             Some(_) if wanted == Wanted::Deferred => Vec::new(),
             Some(grid) => {
                 let unit: Vec<Vec3> = points.iter().map(|p| self.to_box(*p)).collect();

@@ -23,7 +23,7 @@ use rayon::prelude::*;
 
 use super::volume::{
     RayOutput, RayOutputGrad, composite, composite_backward, expected_point,
-    expected_point_backward,
+    expected_point_backward, weights_backward,
 };
 use crate::geom::rays::{Ray, sample_pdf, stratified};
 use crate::nn::field::{BatchGrad, Field, Wanted};
@@ -57,6 +57,10 @@ pub struct Fields<'a> {
     pub fine: &'a Field,
     /// Whether `fine` is `coarse` (their gradients are then summed).
     pub shared: bool,
+    /// Whether `coarse` is a proposal field ([`super::proposal`]): the fine pass then renders
+    /// only the samples drawn from its weights, and the coarse pass's gradient comes from
+    /// [`RayGrad::proposal`] alone and stops at its field, short of the rays.
+    pub proposal: bool,
 }
 
 impl<'a> Fields<'a> {
@@ -67,6 +71,17 @@ impl<'a> Fields<'a> {
             coarse,
             fine: fine.unwrap_or(coarse),
             shared: fine.is_none(),
+            proposal: false,
+        }
+    }
+
+    /// A proposal field for the coarse samples and `main` for the fine ones.
+    pub fn with_proposal(proposal: &'a Field, main: &'a Field) -> Self {
+        Self {
+            coarse: proposal,
+            fine: main,
+            shared: false,
+            proposal: true,
         }
     }
 }
@@ -121,12 +136,15 @@ pub struct PassGrad {
 }
 
 /// The loss's gradient with respect to a ray's passes.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct RayGrad {
     /// Coarse pass.
     pub coarse: PassGrad,
     /// Fine pass.
     pub fine: PassGrad,
+    /// With a proposal field, the gradient with respect to the coarse pass's weights (the
+    /// interlevel loss's), which is all that reaches that field; empty otherwise.
+    pub proposal: Vec<f32>,
 }
 
 /// Gradients of a batch.
@@ -311,8 +329,9 @@ fn render_chunk(
             u.sort_by(f32::total_cmp);
             let mut t = sample_pdf(&edges, w, &u);
             // A shared field merges the new samples into the coarse ones, which needs them
-            // sorted (sample_pdf keeps them so; this makes sure); a field of its own takes both.
-            if !fields.shared {
+            // sorted (sample_pdf keeps them so; this makes sure); a field of its own takes both,
+            // unless the coarse field is a proposal field.
+            if !fields.shared && !fields.proposal {
                 t.extend_from_slice(&c.t);
             }
             t.sort_by(f32::total_cmp);
@@ -426,6 +445,24 @@ fn sample_grads(
         .collect()
 }
 
+/// Per ray, a proposal pass's samples' gradients (densities; colours zero) from the
+/// gradient with respect to its weights (none: zero); nothing reaches the rays.
+fn proposal_grads(passes: &[&Pass], grads: &[RayGrad]) -> Vec<(Vec<f32>, Vec<Vec3>)> {
+    passes
+        .iter()
+        .zip(grads)
+        .map(|(p, g)| {
+            let n = p.t.len();
+            let d_sigma = if g.proposal.len() == n {
+                weights_backward(&p.out, &p.delta, &g.proposal)
+            } else {
+                vec![0.0; n]
+            };
+            (d_sigma, vec![Vec3::ZERO; n])
+        })
+        .collect()
+}
+
 /// The backward pass of `field` at each ray's samples `ts`, whose gradients are `g`; the
 /// points' gradients, when `wanted` forms them here, are carried onto the rays.
 #[expect(
@@ -526,7 +563,11 @@ fn chunk_grads(
             let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
             let mut ts: Vec<Vec<f32>> = coarse.iter().map(|p| p.t.clone()).collect();
             let mut enc = encodings(&coarse);
-            let mut g = sample_grads(rays, &coarse, &gc, &mut d_origin, &mut d_direction);
+            let mut g = if fields.proposal {
+                proposal_grads(&coarse, grads)
+            } else {
+                sample_grads(rays, &coarse, &gc, &mut d_origin, &mut d_direction)
+            };
             let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
             let mut own_fine = None;
             if let Some(fine) = fine {
@@ -560,16 +601,29 @@ fn chunk_grads(
                     ));
                 }
             }
-            let c = field_backward(
-                fields.coarse,
-                rays,
-                &ts,
-                enc,
-                &g,
-                &mut d_origin,
-                &mut d_direction,
-                wanted,
-            );
+            // A proposal field's gradient stops at its parameters; refinement needs none.
+            let coarse_wanted = match (fields.proposal, wanted) {
+                (false, w) => Some(w),
+                (true, Wanted::Points) => None,
+                (true, _) => Some(Wanted::Params),
+            };
+            let c = match coarse_wanted {
+                Some(w) => field_backward(
+                    fields.coarse,
+                    rays,
+                    &ts,
+                    enc,
+                    &g,
+                    &mut d_origin,
+                    &mut d_direction,
+                    w,
+                ),
+                None => FieldGrad {
+                    ts,
+                    points: Vec::new(),
+                    grad: BatchGrad::default(),
+                },
+            };
             ChunkGrad {
                 coarse: c,
                 fine: own_fine,
@@ -601,15 +655,15 @@ fn render_backward_as(
     wanted: Wanted,
 ) -> RenderGrad {
     let chunks = chunk_grads(fields, rays, renders, grads, wanted);
-    let sum = |field: &Field, batches: &[(&[Vec3], &BatchGrad)]| match wanted {
-        Wanted::Deferred => field.accumulate_with_points(batches),
+    let sum = |field: &Field, batches: &[(&[Vec3], &BatchGrad)], proposal: bool| match wanted {
+        Wanted::Deferred if !proposal => field.accumulate_with_points(batches),
         _ => (field.accumulate(batches), None),
     };
     let coarse: Vec<(&[Vec3], &BatchGrad)> = chunks
         .iter()
         .map(|c| (c.coarse.points.as_slice(), &c.coarse.grad))
         .collect();
-    let (tensors, coarse_points) = sum(fields.coarse, &coarse);
+    let (tensors, coarse_points) = sum(fields.coarse, &coarse, fields.proposal);
     let mut out = RenderGrad {
         coarse: tensors,
         ..RenderGrad::default()
@@ -620,7 +674,7 @@ fn render_backward_as(
         .collect();
     let mut fine_points = None;
     if !fine.is_empty() {
-        (out.fine, fine_points) = sum(fields.fine, &fine);
+        (out.fine, fine_points) = sum(fields.fine, &fine, false);
     }
     let mut coarse_points = coarse_points.map(Vec::into_iter);
     let mut fine_points = fine_points.map(Vec::into_iter);
@@ -760,6 +814,7 @@ mod tests {
             RayGrad {
                 coarse: g,
                 fine: PassGrad::default(),
+                proposal: Vec::new(),
             };
             rs.len()
         ];
@@ -838,6 +893,7 @@ mod tests {
                         point: 0.5 * *wp,
                     },
                     fine: g,
+                    proposal: Vec::new(),
                 }
             })
             .collect();
@@ -853,6 +909,7 @@ mod tests {
                     point: g.coarse.point + g.fine.point,
                 },
                 fine: PassGrad::default(),
+                proposal: Vec::new(),
             })
             .collect();
         let an = render_backward(fields, &rs, &renders, &grads);
@@ -907,6 +964,7 @@ mod tests {
                     },
                     point: 0.1 * Vec3::new(c[9], c[10], c[11]),
                 },
+                proposal: Vec::new(),
             })
             .collect();
         let shared = Fields::new(&a, None);
@@ -960,6 +1018,76 @@ mod tests {
         }
     }
 
+    /// With a proposal field, the fine pass renders only the samples drawn from the proposal's
+    /// weights, through the main field; the interlevel loss's gradient reaches the proposal
+    /// field's parameters, matching central differences of that loss at the main pass's
+    /// (fixed) samples and weights (tolerance 2 % + 1e-4), and neither the rays nor the main
+    /// field.
+    #[test]
+    fn a_proposal_field_takes_the_interlevel_gradient_alone() {
+        use super::super::proposal::interlevel;
+        let (p, m) = (field(1), field(3));
+        let fields = Fields::with_proposal(&p, &m);
+        let s = FINE;
+        let rs = rays(70);
+        let renders = render(fields, &rs, s, 3);
+        for r in &renders {
+            assert_eq!((r.coarse.t.len(), r.last().t.len()), (s.coarse, s.fine));
+        }
+        let coarse_only = Sampling { fine: 0, ..s };
+        let loss_of = |f: &Field| -> (f64, Vec<RayGrad>) {
+            let mut sum = 0.0;
+            let grads = render(Fields::new(f, None), &rs, coarse_only, 3)
+                .iter()
+                .zip(&renders)
+                .map(|(c, r)| {
+                    let (c, f) = (&c.coarse, r.last());
+                    let (l, d) = interlevel(&c.t, &c.out.weights, &f.t, &f.out.weights);
+                    sum += f64::from(l);
+                    RayGrad {
+                        proposal: d,
+                        ..RayGrad::default()
+                    }
+                })
+                .collect();
+            (sum, grads)
+        };
+        let (loss, grads) = loss_of(&p);
+        assert!(loss > 0.0, "the proposal bounds every ray: nothing to test");
+        let g = render_backward(fields, &rs, &renders, &grads);
+        assert!(
+            g.d_origin
+                .iter()
+                .chain(&g.d_direction)
+                .all(|v| *v == Vec3::ZERO)
+        );
+        assert!(g.fine.iter().flatten().all(|v| *v == 0.0));
+        // The table, the hidden layer's weight and the head's weight: each one's two entries
+        // of the largest gradient.
+        let mut checked = 0;
+        for tensor in [0, 1, g.coarse.len() - 2] {
+            let an = &g.coarse[tensor];
+            let mut order: Vec<usize> = (0..an.len()).collect();
+            order.sort_by(|a, b| an[*b].abs().total_cmp(&an[*a].abs()));
+            for &i in &order[..2] {
+                let h = 1e-3f32;
+                let bump = |sign: f32| {
+                    let mut q = p.clone();
+                    q.params_mut()[tensor][i] += sign * h;
+                    loss_of(&q).0
+                };
+                let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(h));
+                let a = f64::from(an[i]);
+                assert!(
+                    (fd - a).abs() < 0.02 * a.abs().max(fd.abs()) + 1e-4,
+                    "tensor {tensor} entry {i}: analytic {a} vs finite difference {fd}"
+                );
+                checked += usize::from(a.abs() > 1e-3);
+            }
+        }
+        assert!(checked >= 4, "too few parameters with a gradient to check");
+    }
+
     #[test]
     fn fine_pass_gradients_and_thread_determinism() {
         let (a, b) = (field(1), field(3));
@@ -984,6 +1112,7 @@ mod tests {
                     },
                     point: Vec3::new(0.0, 0.0, 1.0),
                 },
+                proposal: Vec::new(),
             })
             .collect();
         let g2 = render_backward(fields, &rs, &renders, &grads);

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::pose_net::{PoseSource, PredictedPoses};
 use super::ray_batch::Rays;
-use super::render::{Renders, fields};
+use super::render::{RenderConfig, Renders};
 use super::training::{TrainLog, TrainSetup, Trainer};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::app::Step;
@@ -42,6 +42,9 @@ pub struct LossConfig {
     pub beta2: f32,
     /// The fields' Adam denominator guard (1e-8; instant-ngp: 1e-15).
     pub eps: f32,
+    /// Weight of the interlevel loss that trains a proposal field (`render.proposal`;
+    /// nerfacto: 1).
+    pub interlevel: f32,
     /// Cut the gradient into the poses (an ablation: poses then never move; nor does the
     /// epipolar polish move them).
     pub freeze_poses: bool,
@@ -57,6 +60,7 @@ impl Default for LossConfig {
             decay_steps: 250_000,
             beta2: 0.999,
             eps: 1e-8,
+            interlevel: 1.0,
             freeze_poses: false,
         }
     }
@@ -88,6 +92,7 @@ impl LossConfig {
         }
         check("loss.alpha", self.alpha, Bound::NonNegative)?;
         check("loss.beta", self.beta, Bound::NonNegative)?;
+        check("loss.interlevel", self.interlevel, Bound::NonNegative)?;
         check("loss.beta2", self.beta2, Bound::BelowOne)?;
         check("loss.eps", self.eps, Bound::Positive)?;
         check("loss.decay_rate", self.decay_rate, Bound::Fraction)
@@ -136,12 +141,14 @@ fn loss_system(
     mut log: ResMut<TrainLog>,
     step: Res<Step>,
     pose_cfg: Res<super::pose_net::PoseNetConfig>,
+    render_cfg: Res<RenderConfig>,
 ) -> Result<(), PipelineError> {
     let started = Instant::now();
     let b = &rays.0;
     let w = LossWeights {
         alpha: cfg.alpha,
         beta: cfg.beta,
+        proposal: render_cfg.proposal.then_some(cfg.interlevel),
     };
     let (terms, grads) = sanerf_loss(&renders.0, &b.target, &b.keypoints, w);
     let diverged = |what: &str| PipelineError::Diverged {
@@ -152,7 +159,7 @@ fn loss_system(
         return Err(diverged("the loss"));
     }
     let state = &trainer.0;
-    let mut g = render_backward(fields(state), &b.rays, &renders.0, &grads);
+    let mut g = render_backward(render_cfg.fields(state), &b.rays, &renders.0, &grads);
     if inject_nan(step.0)
         && let Some(v) = g.coarse.first_mut().and_then(|t| t.first_mut())
     {
@@ -242,7 +249,11 @@ fn loss_system(
         ("/loss/pr", terms.pr),
         ("/loss/l3d", terms.l3d),
         ("/loss/lr", lr),
-    ] {
+        ("/loss/interlevel", terms.interlevel),
+    ]
+    .into_iter()
+    .take(if render_cfg.proposal { 5 } else { 4 })
+    {
         w.write(
             topic,
             &Scalar {

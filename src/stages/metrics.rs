@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use super::ingest::ReferencePoses;
 use super::loss::StepLoss;
 use super::pose_net::frame_transforms;
-use super::render::{RenderConfig, fields};
+use super::render::RenderConfig;
 use super::training::{
     CheckpointHash, LastStep, Progress, TrainClock, TrainLog, TrainSetup, Trainer,
 };
@@ -196,7 +196,7 @@ pub fn evaluate(
     let s = &setup.setup;
     let poses = poses_with_registration(
         state,
-        fields(state),
+        render_cfg.fields(state),
         s,
         render_cfg.sampling(setup.t_range, false),
     );
@@ -268,7 +268,7 @@ pub fn evaluate(
                 continue;
             };
             let cam = &s.cameras[k];
-            let rgb = render_view(fields(state), cam, &pose, &s.space, sampling);
+            let rgb = render_view(render_cfg.fields(state), cam, &pose, &s.space, sampling);
             let (w, h) = (s.images[k].width, s.images[k].height);
             let pred = ImageF::from_rgb(w, h, &rgb);
             let truth = ImageF::from_rgb(w, h, &s.images[k].rgb);

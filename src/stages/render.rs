@@ -49,6 +49,14 @@ pub struct RenderConfig {
     pub fine_samples: usize,
     /// A separate fine field; default: yes for mlp (the paper's code), no for hashgrid.
     pub fine_field: Option<bool>,
+    /// A proposal field (mip-NeRF 360's, as nerfacto uses it) renders the coarse samples: a
+    /// small density-only hash field trained by the interlevel loss (`loss.interlevel`), so
+    /// that the field renders only the `fine_samples` drawn from its weights.
+    pub proposal: bool,
+    /// The proposal field's hidden width (one hidden layer).
+    pub proposal_hidden: usize,
+    /// The proposal field's hash encoding.
+    pub proposal_hash: HashGridConfig,
     /// Coarse-to-fine (hashgrid): the finer levels open one by one over this fraction of the
     /// steps (BARF's schedule for encodings); 0 opens them all from the start.
     pub coarse_to_fine: f32,
@@ -77,6 +85,14 @@ impl Default for RenderConfig {
             coarse_samples: 64,
             fine_samples: 64,
             fine_field: None,
+            proposal: false,
+            proposal_hidden: 16,
+            proposal_hash: HashGridConfig {
+                levels: 5,
+                log2_table: 16,
+                base_resolution: 16,
+                max_resolution: 256,
+            },
             coarse_to_fine: 0.0,
             log_every: 10,
             image_every: 1000,
@@ -103,9 +119,29 @@ impl RenderConfig {
         }
     }
 
-    /// Whether the fine samples have their own field.
+    /// The proposal field's shape: a hash encoding, one hidden layer, in the field's box.
+    pub fn proposal_config(&self) -> FieldConfig {
+        FieldConfig {
+            kind: FieldKind::Hashgrid,
+            hidden: self.proposal_hidden,
+            depth: 1,
+            hash: self.proposal_hash,
+            ..self.field_config()
+        }
+    }
+
+    /// Whether the fine samples have their own field (always with a proposal field).
     pub fn separate_fine_field(&self) -> bool {
-        self.fine_samples > 0 && self.fine_field.unwrap_or(self.field == FieldKind::Mlp)
+        self.fine_samples > 0
+            && (self.proposal || self.fine_field.unwrap_or(self.field == FieldKind::Mlp))
+    }
+
+    /// The fields of a state that this config made.
+    pub fn fields<'a>(&self, state: &'a TrainState) -> Fields<'a> {
+        match &state.fine {
+            Some(main) if self.proposal => Fields::with_proposal(&state.coarse, main),
+            fine => Fields::new(&state.coarse, fine.as_ref()),
+        }
     }
 
     /// Checks ranges.
@@ -117,8 +153,19 @@ impl RenderConfig {
         if self.coarse_samples < 3 {
             return bad("coarse_samples", "must be at least 3");
         }
-        if self.hash.levels == 0 || !(4..=24).contains(&self.hash.log2_table) {
-            return bad("hash", "needs levels >= 1 and log2_table in 4..=24");
+        for (key, hash) in [("hash", &self.hash), ("proposal_hash", &self.proposal_hash)] {
+            if hash.levels == 0 || !(4..=24).contains(&hash.log2_table) {
+                return bad(key, "needs levels >= 1 and log2_table in 4..=24");
+            }
+        }
+        if self.proposal && self.fine_samples == 0 {
+            return bad("fine_samples", "must be at least 1 with a proposal field");
+        }
+        if self.proposal && self.fine_field == Some(false) {
+            return bad("fine_field", "cannot be false with a proposal field");
+        }
+        if self.proposal && self.proposal_hidden == 0 {
+            return bad("proposal_hidden", "must be at least 1");
         }
         if (0..3).any(|k| self.box_max[k] <= self.box_min[k]) {
             return bad("box_max", "must exceed box_min on every axis");
@@ -139,11 +186,6 @@ impl RenderConfig {
             perturb,
         }
     }
-}
-
-/// The fields of a state.
-pub fn fields(state: &TrainState) -> Fields<'_> {
-    Fields::new(&state.coarse, state.fine.as_ref())
 }
 
 /// The step's renders, one per ray of [`Rays`].
@@ -174,7 +216,7 @@ fn render_system(
     }
     let s = cfg.sampling(setup.t_range, true);
     let salt = seed.0.wrapping_mul(0x9e37_79b9).wrapping_add(step.0);
-    let out = render_for_backward(fields(&trainer.0), &rays.0.rays, s, salt);
+    let out = render_for_backward(cfg.fields(&trainer.0), &rays.0.rays, s, salt);
     let space = &setup.setup.space;
     if cfg.log_every > 0 && step.0.is_multiple_of(cfg.log_every) {
         let (points, colours) = keypoint_points(&rays.0, &out, space);
@@ -188,7 +230,7 @@ fn render_system(
             let w = cfg.image_width.min(full.width);
             let h = ((u64::from(full.height) * u64::from(w)) / u64::from(full.width)).max(1);
             let cam = full.resized(w, h as u32);
-            let rgb = render_view(fields(&trainer.0), &cam, pose, space, sampling);
+            let rgb = render_view(cfg.fields(&trainer.0), &cam, pose, space, sampling);
             let image = rgb8_image(&rgb, cam.width, cam.height, camera_frame(*frame));
             log.writer()?
                 .write(&camera_topic("render", *frame, "rgb"), &image)?;

@@ -183,7 +183,12 @@ pub fn fresh_state(
     let mut rng = SplitMix64::new(seed ^ 0xf1e1d);
     let mut uniform = || rng.unit();
     let cfg = render.field_config();
-    let coarse = crate::nn::field::Field::new(cfg, &mut uniform);
+    let first = if render.proposal {
+        render.proposal_config()
+    } else {
+        cfg
+    };
+    let coarse = crate::nn::field::Field::new(first, &mut uniform);
     let fine = render
         .separate_fine_field()
         .then(|| crate::nn::field::Field::new(cfg, &mut uniform));

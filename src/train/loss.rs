@@ -4,10 +4,14 @@
 //!   (nerf-pytorch's `img2mse`, a mean over rays and channels).
 //! - `L_3D`: for each correspondence whose three expected points exist, the squared
 //!   distances of the three pairs, summed; the mean over those correspondences.
+//!
+//! With a proposal field rendering the coarse pass, that pass enters neither term: it takes
+//! the interlevel loss ([`crate::render::proposal`]), a mean over rays, with its own weight.
 
 use glam::Vec3;
 
 use crate::render::batch::{Pass, PassGrad, RayGrad, RayRender};
+use crate::render::proposal::interlevel;
 
 /// The loss weights.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -16,6 +20,8 @@ pub struct LossWeights {
     pub alpha: f32,
     /// Weight of `L_3D`.
     pub beta: f32,
+    /// With a proposal field rendering the coarse pass: the interlevel loss's weight.
+    pub proposal: Option<f32>,
 }
 
 /// The loss's terms for a batch.
@@ -27,6 +33,8 @@ pub struct LossTerms {
     pub pr: f32,
     /// `L_3D`, coarse plus fine.
     pub l3d: f32,
+    /// The interlevel loss (with a proposal field; else 0).
+    pub interlevel: f32,
     /// The last pass's colour MSE (for the training PSNR).
     pub mse: f32,
     /// Correspondences whose three points existed.
@@ -56,7 +64,12 @@ pub fn sanerf_loss(
     let mut grads = vec![RayGrad::default(); renders.len()];
     let mut terms = LossTerms::default();
     let fine = renders.first().is_some_and(|r| r.fine.is_some());
-    let passes: &[bool] = if fine { &[false, true] } else { &[false] };
+    let proposal = w.proposal.filter(|_| fine);
+    let passes: &[bool] = match (fine, proposal) {
+        (true, Some(_)) => &[true],
+        (true, None) => &[false, true],
+        (false, _) => &[false],
+    };
     for &is_fine in passes {
         let mut se = 0.0f32;
         for ((r, t), g) in renders.iter().zip(target).zip(&mut grads) {
@@ -98,7 +111,18 @@ pub fn sanerf_loss(
         }
         terms.l3d += l3d / m;
     }
-    terms.total = w.alpha * terms.pr + w.beta * terms.l3d;
+    if let Some(weight) = proposal {
+        let mut sum = 0.0;
+        for (r, g) in renders.iter().zip(&mut grads) {
+            let (c, f) = (&r.coarse, r.last());
+            let (loss, d) = interlevel(&c.t, &c.out.weights, &f.t, &f.out.weights);
+            sum += loss;
+            g.proposal = d.into_iter().map(|v| weight * v / n).collect();
+        }
+        terms.interlevel = sum / n;
+    }
+    terms.total =
+        w.alpha * terms.pr + w.beta * terms.l3d + proposal.unwrap_or(0.0) * terms.interlevel;
     (terms, grads)
 }
 
@@ -145,6 +169,7 @@ mod tests {
             LossWeights {
                 alpha: 1.0,
                 beta: 0.5,
+                proposal: None,
             },
         );
         // L_pr = (3 * 0.25 + 3 * 1 + 0) / 9.

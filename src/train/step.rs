@@ -112,6 +112,7 @@ mod tests {
             let w = LossWeights {
                 alpha: 1.0,
                 beta: 1.0,
+                proposal: None,
             };
             let (terms, grads) = sanerf_loss(&renders, &batch.target, &batch.keypoints, w);
             (terms.total, batch, renders, grads)

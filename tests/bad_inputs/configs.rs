@@ -144,6 +144,19 @@ fn bad_configs_fail_cleanly() {
             ),
         ),
         c(
+            "a proposal field without fine samples to draw",
+            "render.fine_samples".into(),
+            args(
+                good.display().to_string(),
+                &[
+                    "--set",
+                    "render.proposal=true",
+                    "--set",
+                    "render.fine_samples=0",
+                ],
+            ),
+        ),
+        c(
             "zero time budget",
             "run.max_minutes".into(),
             args(good.display().to_string(), &["--set", "run.max_minutes=0"]),

@@ -6,7 +6,8 @@
 //!   (focal 407, LLFF fern at 1/8), each camera a learnable pose (Euler angles + translation);
 //!   NDC, `n_coarse` stratified plus `n_fine` importance samples (the fine pass evaluates both),
 //!   loss MSE(coarse) + MSE(fine) + beta L_3D over ray triplets, backward to the fields and
-//!   the poses, one Adam step. `--render` also times render-only passes.
+//!   the poses, one Adam step. `--render` also times render-only passes. `--proposal` puts a
+//!   proposal field on the coarse samples (`render.proposal`).
 //! - `pose-net`: the pose net's forward and a training step (forward, backward, Adam) on a
 //!   triplet stack of 9 x H x W; `--layers` also times each convolution alone, and
 //!   `SANERF_SCALAR=1` runs every layer as im2col + GEMM instead of the direct kernels.

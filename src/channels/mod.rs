@@ -180,6 +180,10 @@ pub const ALL: &[ChannelSpec] = &[
         schema: "sanerf.Scalar",
     },
     ChannelSpec {
+        topic: "/loss/interlevel",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
         topic: "/metrics/train_psnr",
         schema: "sanerf.Scalar",
     },

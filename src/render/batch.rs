@@ -8,6 +8,10 @@
 //!   serves both passes, only the new samples go through it: the coarse samples' values are
 //!   the same, so they are merged in, and in the backward pass each of them takes the sum of
 //!   its two passes' gradients (a third less field work at 64 + 64 samples).
+//! - Proposal ([`Fields::with_proposal`]): a small proposal field renders the coarse samples,
+//!   and the field only the fine ones, unmerged; the proposal pass's only gradient is the
+//!   interlevel loss's ([`super::proposal`]) with respect to its weights, and it stops at the
+//!   proposal field's parameters.
 //! - `delta_i = (t_{i+1} - t_i) |d|`, the last `1e10 |d|` (a far wall): the direction's length
 //!   is folded in, as nerf-pytorch does, so that opacity is per unit of length along every ray.
 //!   (Without it, opacity was per unit of `t`, whose length differs from camera to camera in

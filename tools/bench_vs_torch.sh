@@ -10,6 +10,8 @@ for r in $(seq "$rounds"); do
     echo "ours mlp t$t $($bench train-step --field mlp --batch 1024 --threads $t --steps 2 --render)"
     echo "torch mlp t$t $($py "$base/nerf_torch_bench.py" --field mlp --batch 1024 --threads $t --steps 2)"
     echo "ours hashgrid t$t $($bench train-step --field hashgrid --batch 1024 --threads $t --steps 3 --render)"
+    # fern's preset sampling: a proposal field, 64 + 32 samples, 2^17 entries a level.
+    echo "ours hashgrid-fern t$t $($bench train-step --field hashgrid --batch 1024 --threads $t --steps 8 --render --n-coarse 64 --n-fine 32 --proposal --log2-table 17)"
     echo "torch hash t$t $($py "$base/nerf_torch_bench.py" --field hash --batch 1024 --threads $t --steps 3)"
     echo "torch hashc t$t $($py "$base/nerf_torch_bench.py" --field hashc --batch 1024 --threads $t --steps 3)"
     echo "ours posenet t$t $($bench pose-net --threads $t --reps 3)"

@@ -25,6 +25,20 @@ pub struct BearingMatch {
     pub cameras: [usize; 2],
     /// Camera `cameras[0]`'s bearing, then camera `cameras[1]`'s.
     pub bearings: [DVec3; 2],
+    /// How many times the match counts in the loss (1 for one observation; a weight of `k`
+    /// solves as `k` copies of the match would).
+    pub weight: f64,
+}
+
+impl BearingMatch {
+    /// A match of weight 1.
+    pub fn new(cameras: [usize; 2], bearings: [DVec3; 2]) -> Self {
+        Self {
+            cameras,
+            bearings,
+            weight: 1.0,
+        }
+    }
 }
 
 /// What a solve did.
@@ -70,15 +84,23 @@ fn pair_residual(pa: &DAffine3, pb: &DAffine3, m: &BearingMatch, focal: f64) -> 
 fn cost(poses: &[DAffine3], matches: &[BearingMatch], focal: f64, delta: f64) -> f64 {
     matches
         .iter()
-        .map(|m| huber(match_residual(poses, m, focal), delta).1)
+        .map(|m| m.weight * huber(match_residual(poses, m, focal), delta).1)
         .sum()
 }
 
+/// The total weight of `matches`.
+fn weight(matches: &[BearingMatch]) -> f64 {
+    matches.iter().map(|m| m.weight).sum()
+}
+
 fn rms(poses: &[DAffine3], matches: &[BearingMatch], focal: f64) -> f64 {
-    let n = matches.len().max(1) as f64;
+    let n = weight(matches);
+    if n <= 0.0 {
+        return 0.0;
+    }
     (matches
         .iter()
-        .map(|m| match_residual(poses, m, focal).powi(2))
+        .map(|m| m.weight * match_residual(poses, m, focal).powi(2))
         .sum::<f64>()
         / n)
         .sqrt()
@@ -120,7 +142,7 @@ pub fn solve(
         let mut jtr = DVector::<f64>::zeros(n);
         for m in matches {
             let r = match_residual(poses, m, focal);
-            let (w, _) = huber(r, huber_px);
+            let w = huber(r, huber_px).0 * m.weight;
             let mut cols = [(0usize, 0.0f64); 12];
             let mut used = 0;
             for (side, cam) in m.cameras.into_iter().enumerate() {
@@ -168,7 +190,7 @@ pub fn solve(
             .collect();
         let c = cost(&trial, matches, focal, huber_px);
         if c < current {
-            let done = current - c <= 1e-10 * current || c <= 1e-24 * matches.len() as f64;
+            let done = current - c <= 1e-10 * current || c <= 1e-24 * weight(matches);
             poses.copy_from_slice(&trial);
             current = c;
             lambda = (lambda / 3.0).max(1e-9);
@@ -231,10 +253,7 @@ mod tests {
             let b: Vec<DVec3> = (0..poses.len()).map(&mut bearing).collect();
             for a in 0..poses.len() {
                 for c in a + 1..poses.len() {
-                    matches.push(BearingMatch {
-                        cameras: [a, c],
-                        bearings: [b[a], b[c]],
-                    });
+                    matches.push(BearingMatch::new([a, c], [b[a], b[c]]));
                 }
             }
         }

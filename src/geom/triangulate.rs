@@ -108,10 +108,8 @@ mod tests {
         let matches: Vec<BearingMatch> = points
             .iter()
             .flat_map(|p| {
-                [(0, 1), (1, 2), (0, 2)].map(|(a, b)| BearingMatch {
-                    cameras: [a, b],
-                    bearings: [bearing(a, *p), bearing(b, *p)],
-                })
+                [(0, 1), (1, 2), (0, 2)]
+                    .map(|(a, b)| BearingMatch::new([a, b], [bearing(a, *p), bearing(b, *p)]))
             })
             .collect();
         for (q, want) in [(0.0, 2.0), (0.5, 3.0), (1.0, 4.0)] {

@@ -8,6 +8,9 @@
 //! itself it does not: with tiny baselines the solve stalls in other minima (the test in
 //! `geom::epipolar_solve`), so the polish comes after training has set the baselines.
 
+use std::collections::HashMap;
+use std::collections::hash_map::Entry;
+
 use glam::{Affine3A, DAffine3, DVec3};
 
 use super::state::{FramePoses, Setup, TripletView, adams, pose_net_params, predict};
@@ -42,28 +45,32 @@ fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3
     camera_direction(&setup.cameras[t.frames[k]], c[k][0], c[k][1]).as_dvec3()
 }
 
-/// Moves `pose`, a view's registered world_from_camera, to the epipolar minimum of its
-/// correspondences in the triplets `views` (each with the view's place in it) with those of the
-/// triplets' other frames that [`sources`] gives, which stay fixed. `None`, with
-/// `pose` unchanged, when fewer than [`MIN_VIEW_MATCHES`] such matches exist or the polish does
-/// not lower the residual.
+/// Moves `pose`, the registered world_from_camera of view `frame`, to the epipolar minimum of
+/// its correspondences `matches` with posed training views ([`view_matches`]), which stay
+/// fixed, each weighted by the number of triplets that hold it. `None`, with `pose` unchanged, when there are fewer than [`MIN_VIEW_MATCHES`]
+/// matches or the polish does not lower the residual.
 pub fn polish_view(
     setup: &Setup,
-    views: &[(&TripletView, usize)],
+    frame: usize,
+    matches: &[ViewMatch],
     poses: &[Option<Affine3A>],
     pose: &mut Affine3A,
 ) -> Option<SolveReport> {
-    let frame = views.first()?.0.frames[views[0].1];
-    let mut matches = Vec::new();
-    for (t, k, s, _) in sources(setup, views, poses) {
-        matches.extend(t.correspondences.iter().map(|c| BearingMatch {
-            cameras: [frame, t.frames[s]],
-            bearings: [bearing(setup, t, c, k), bearing(setup, t, c, s)],
-        }));
-    }
     if matches.len() < MIN_VIEW_MATCHES {
         return None;
     }
+    let direction = |k: usize, px: [f32; 2]| camera_direction(&setup.cameras[k], px[0], px[1]);
+    let matches: Vec<BearingMatch> = matches
+        .iter()
+        .map(|m| BearingMatch {
+            cameras: [frame, m.source],
+            bearings: [
+                direction(frame, m.pixels[0]).as_dvec3(),
+                direction(m.source, m.pixels[1]).as_dvec3(),
+            ],
+            weight: f64::from(m.triplets),
+        })
+        .collect();
     let mut world: Vec<DAffine3> = poses
         .iter()
         .map(|p| p.map_or(DAffine3::IDENTITY, |p| affine_f64(&p)))
@@ -78,22 +85,60 @@ pub fn polish_view(
     })
 }
 
-/// What registering a view may lean on, for the triplets `views` that hold it (each with the
-/// view's place `k` in it): `(triplet, k, s, pose)` for each of the triplet's other frames `s`
-/// that is a training view with a pose in `poses` (a registered test view's pose is itself an
-/// estimate).
-pub fn sources<'a>(
-    setup: &'a Setup,
-    views: &'a [(&'a TripletView, usize)],
-    poses: &'a [Option<Affine3A>],
-) -> impl Iterator<Item = (&'a TripletView, usize, usize, Affine3A)> + 'a {
-    views.iter().flat_map(move |&(t, k)| {
-        (0..3).filter_map(move |s| {
-            let other = t.frames[s];
-            let pose = (s != k && !setup.is_test[other]).then(|| poses[other]);
-            pose.flatten().map(|p| (t, k, s, p))
-        })
-    })
+/// A correspondence of a view with a posed training view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewMatch {
+    /// The training view (frame index).
+    pub source: usize,
+    /// The pixels: in the view, then in the training view.
+    pub pixels: [[f32; 2]; 2],
+    /// How many of the triplets hold it.
+    pub triplets: u32,
+}
+
+/// What registering a view may lean on, from the triplets `views` that hold it (each with the
+/// view's place in it): its correspondences with each of the triplets' other frames that is a
+/// training view with a pose in `poses` (a registered test view's pose is itself an estimate),
+/// each pair of pixels once, in the order in which the triplets first give it, with the number
+/// of triplets that give it.
+///
+/// A pair of views shares its matches with every triplet that holds both, so the triplets
+/// repeat each pair: on flower (504x378) a test view lies in 1584 triplets, whose 250 000
+/// pairs are about 48 copies each of some 5000. The copies are the same 2D-3D match, so PnP
+/// takes each once (a fifth of a second where the copies took 11-14 s); the count says in how
+/// many triplets the match held, and the polish weighs each match by it: on fern's 28000-step
+/// run (2026-12-22) the test views' position error was 0.040 with the weights and 0.094
+/// without them (24.97 and 24.41 dB).
+pub fn view_matches(
+    setup: &Setup,
+    views: &[(&TripletView, usize)],
+    poses: &[Option<Affine3A>],
+) -> Vec<ViewMatch> {
+    let mut at: HashMap<(usize, [u32; 2], [u32; 2]), usize> = HashMap::new();
+    let mut out: Vec<ViewMatch> = Vec::new();
+    for &(t, k) in views {
+        for s in 0..3 {
+            let source = t.frames[s];
+            if s == k || setup.is_test[source] || poses[source].is_none() {
+                continue;
+            }
+            for c in &t.correspondences {
+                let key = (source, c[k].map(f32::to_bits), c[s].map(f32::to_bits));
+                match at.entry(key) {
+                    Entry::Occupied(e) => out[*e.get()].triplets += 1,
+                    Entry::Vacant(e) => {
+                        e.insert(out.len());
+                        out.push(ViewMatch {
+                            source,
+                            pixels: [c[k], c[s]],
+                            triplets: 1,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Every pair of every training triplet's correspondences, as camera-frame bearings.
@@ -102,10 +147,10 @@ pub fn bearing_matches(setup: &Setup) -> Vec<BearingMatch> {
     for t in setup.train_triplets() {
         for c in &t.correspondences {
             for (a, b) in [(0, 1), (1, 2), (0, 2)] {
-                out.push(BearingMatch {
-                    cameras: [t.frames[a], t.frames[b]],
-                    bearings: [bearing(setup, t, c, a), bearing(setup, t, c, b)],
-                });
+                out.push(BearingMatch::new(
+                    [t.frames[a], t.frames[b]],
+                    [bearing(setup, t, c, a), bearing(setup, t, c, b)],
+                ));
             }
         }
     }
@@ -322,9 +367,11 @@ mod tests {
             .collect();
         let matches: Vec<BearingMatch> = points
             .iter()
-            .map(|p| BearingMatch {
-                cameras: [0, 1],
-                bearings: [0, 1].map(|k| truth[k].inverse().transform_point3(*p)),
+            .map(|p| {
+                BearingMatch::new(
+                    [0, 1],
+                    [0, 1].map(|k| truth[k].inverse().transform_point3(*p)),
+                )
             })
             .collect();
         let mut world = truth.map(|p| DAffine3::from_translation(0.6 * p.translation));

@@ -6,12 +6,14 @@
 //! constraint of those correspondences with the posed views ([`polish_view`]). Nothing here
 //! trains: the field and the other poses are only read.
 
+use std::collections::BTreeMap;
+
 use glam::{Affine3A, Mat3, Vec3};
 use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
 use super::eval::render_pixels;
-use super::polish::{polish_view, sources};
+use super::polish::{ViewMatch, polish_view, view_matches};
 use super::rays::Space;
 use super::state::{Setup, TrainState, TripletView, current_poses};
 use crate::geom::Pinhole;
@@ -170,7 +172,8 @@ pub fn field_points(
 
 /// Registers every frame of `setup.pose_order` that has no pose in `poses`, in that order,
 /// from every triplet of `setup.triplets` that holds it: the correspondences' points come from
-/// the triplets' posed training views ([`sources`]), their pixels from the frame. Solved
+/// the triplets' posed training views ([`view_matches`], each pair of pixels once), their
+/// pixels from the frame. Solved
 /// poses are written into `poses`; each attempt is returned with its frame.
 pub fn register_unposed(
     fields: Fields<'_>,
@@ -188,26 +191,34 @@ pub fn register_unposed(
             .iter()
             .filter_map(|t| t.frames.iter().position(|f| *f == frame).map(|k| (t, k)))
             .collect();
-        let (mut world, mut image, mut leaned_on) = (Vec::new(), Vec::new(), 0);
-        for (t, k, s, pose) in sources(setup, &views, poses) {
-            leaned_on += 1;
-            let pixels: Vec<[f32; 2]> = t.correspondences.iter().map(|c| c[s]).collect();
-            let camera = &setup.cameras[t.frames[s]];
+        let matches = view_matches(setup, &views, poses);
+        // Each training view's pixels, rendered along its rays at once.
+        let mut by_source: BTreeMap<usize, Vec<&ViewMatch>> = BTreeMap::new();
+        for m in &matches {
+            by_source.entry(m.source).or_default().push(m);
+        }
+        let (mut world, mut image) = (Vec::new(), Vec::new());
+        for (&source, ms) in &by_source {
+            let Some(pose) = poses[source] else {
+                continue;
+            };
+            let pixels: Vec<[f32; 2]> = ms.iter().map(|m| m.pixels[1]).collect();
+            let camera = &setup.cameras[source];
             let points = field_points(fields, camera, &pose, &pixels, &setup.space, sampling);
-            for (p, c) in points.iter().zip(&t.correspondences) {
+            for (p, m) in points.iter().zip(ms) {
                 if let Some(p) = p {
                     world.push(*p);
-                    image.push(c[k]);
+                    image.push(m.pixels[0]);
                 }
             }
         }
-        let mut result = if leaned_on == 0 {
+        let mut result = if by_source.is_empty() {
             Err(RegisterError::NoPosedAnchor)
         } else {
             solve_pnp(&world, &image, &setup.cameras[frame])
         };
         if let Ok(r) = &mut result {
-            polish_view(setup, &views, poses, &mut r.pose);
+            polish_view(setup, frame, &matches, poses, &mut r.pose);
             poses[frame] = Some(r.pose);
         }
         out.push((frame, result));

@@ -40,15 +40,21 @@ const NEAR_QUANTILE: f64 = 0.01;
 /// The least angle between a match's rays for its point to count in [`rescale_to_near`].
 const MIN_PARALLAX_DEG: f64 = 1.0;
 
+/// The camera-frame bearing of pixel `px` of frame `frame`.
+fn pixel_bearing(setup: &Setup, frame: usize, px: [f32; 2]) -> DVec3 {
+    camera_direction(&setup.cameras[frame], px[0], px[1]).as_dvec3()
+}
+
 /// The camera-frame bearing of correspondence `c` in triplet `t`'s frame `k`.
 fn bearing(setup: &Setup, t: &TripletView, c: &[[f32; 2]; 3], k: usize) -> DVec3 {
-    camera_direction(&setup.cameras[t.frames[k]], c[k][0], c[k][1]).as_dvec3()
+    pixel_bearing(setup, t.frames[k], c[k])
 }
 
 /// Moves `pose`, the registered world_from_camera of view `frame`, to the epipolar minimum of
 /// its correspondences `matches` with posed training views ([`view_matches`]), which stay
-/// fixed, each weighted by the number of triplets that hold it. `None`, with `pose` unchanged, when there are fewer than [`MIN_VIEW_MATCHES`]
-/// matches or the polish does not lower the residual.
+/// fixed, each weighted by the number of triplets that hold it. `None`, with `pose`
+/// unchanged, when there are fewer than [`MIN_VIEW_MATCHES`] matches or the polish does not
+/// lower the residual.
 pub fn polish_view(
     setup: &Setup,
     frame: usize,
@@ -59,14 +65,13 @@ pub fn polish_view(
     if matches.len() < MIN_VIEW_MATCHES {
         return None;
     }
-    let direction = |k: usize, px: [f32; 2]| camera_direction(&setup.cameras[k], px[0], px[1]);
     let matches: Vec<BearingMatch> = matches
         .iter()
         .map(|m| BearingMatch {
             cameras: [frame, m.source],
             bearings: [
-                direction(frame, m.pixels[0]).as_dvec3(),
-                direction(m.source, m.pixels[1]).as_dvec3(),
+                pixel_bearing(setup, frame, m.pixels[0]),
+                pixel_bearing(setup, m.source, m.pixels[1]),
             ],
             weight: f64::from(m.triplets),
         })

@@ -173,8 +173,8 @@ pub fn field_points(
 /// Registers every frame of `setup.pose_order` that has no pose in `poses`, in that order,
 /// from every triplet of `setup.triplets` that holds it: the correspondences' points come from
 /// the triplets' posed training views ([`view_matches`], each pair of pixels once), their
-/// pixels from the frame. Solved
-/// poses are written into `poses`; each attempt is returned with its frame.
+/// pixels from the frame. Solved poses are written into `poses`; each attempt is returned with
+/// its frame.
 pub fn register_unposed(
     fields: Fields<'_>,
     setup: &Setup,

@@ -18,6 +18,7 @@ use crate::stages::metrics::load_checkpoint;
 use crate::stages::{
     PipelineError, RunPlan, RunStatus, Stage, ingest, reference_frame, sift_triplets, training,
 };
+use crate::train::polish::{bearing_matches, known_at_near};
 use crate::train::state::TrainState;
 
 /// Name of the lock file in a run folder.
@@ -471,7 +472,21 @@ fn train(
             if known || f.pose_net.start == crate::stages::pose_net::PoseStart::Reference {
                 let started = world
                     .get_resource::<crate::stages::ingest::ReferencePoses>()
-                    .map(|r| fp.start_at(&r.poses, setup.setup.reference));
+                    .map(|r| {
+                        let s = &setup.setup;
+                        let near = f.pose_net.rescale_near * f64::from(f.ray_batch.near);
+                        // Known poses at the scale that a polish would set.
+                        let scaled = (known && near > 0.0)
+                            .then(|| {
+                                known_at_near(&r.poses, s.reference, &bearing_matches(s), near)
+                            })
+                            .flatten();
+                        if let Some((_, k)) = &scaled {
+                            log::info!("known poses: the world scaled by {k:.3} (rescale_near)");
+                        }
+                        let poses = scaled.map_or_else(|| r.poses.clone(), |(p, _)| p);
+                        fp.start_at(&poses, s.reference)
+                    });
                 let needs = if known {
                     "which pose_net.known_poses needs"
                 } else {

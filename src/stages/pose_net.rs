@@ -53,7 +53,9 @@ pub struct PoseNetConfig {
     pub start: PoseStart,
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
     /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses
-    /// and `kind = "per_frame"`, whose poses start at the reference and stay there.
+    /// and `kind = "per_frame"`, whose poses start at the reference and stay there. With
+    /// `rescale_near`, the reference is scaled as a polish would scale the world (the
+    /// reference's units are its own; fern's are 15 times the scale a polish sets).
     pub known_poses: bool,
     /// Every this many steps (0: never), before the step, move every training camera to the
     /// minimum of the epipolar constraint over all training correspondences, by
@@ -347,7 +349,6 @@ fn pose_net_system(
     mut trainer: ResMut<Trainer>,
     mut log: ResMut<TrainLog>,
     step: Res<Step>,
-    reference: Option<Res<super::ingest::ReferencePoses>>,
 ) -> Result<(), PipelineError> {
     let s = &setup.setup;
     let state = &mut trainer.0;
@@ -365,24 +366,12 @@ fn pose_net_system(
             (anchor, rel, PoseSource::Net(cache), anchor)
         }
     };
-    let mut world_from_camera = [
+    // Known poses are per-frame poses that start at the reference and never move.
+    let world_from_camera = [
         anchor_pose,
         compose(&anchor, rel[0]),
         compose(&anchor, rel[1]),
     ];
-    if cfg.known_poses {
-        let known = |k: usize| -> Option<Affine3A> {
-            let refs = reference.as_ref()?;
-            let r0 = (*refs.poses.get(s.reference)?)?;
-            let rk = (*refs.poses.get(k)?)?;
-            Some((r0.inverse() * rk).as_affine3a())
-        };
-        for (k, f) in frames.iter().enumerate() {
-            world_from_camera[k] = known(*f).ok_or(PipelineError::Train {
-                why: "pose_net.known_poses needs the scene's reference poses".into(),
-            })?;
-        }
-    }
     for k in 1..3 {
         state.poses[frames[k]] = Some(rows(&world_from_camera[k]));
     }

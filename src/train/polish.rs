@@ -200,6 +200,27 @@ pub fn rescale_to_near(
     Some(k)
 }
 
+/// `poses` (the scene's reference poses, where given) in the world camera's frame, scaled
+/// there as [`rescale_to_near`] scales a polished world, since the reference reconstruction's
+/// units are its own; with the factor. `None` where the world camera has no pose or no match
+/// triangulates.
+pub fn known_at_near(
+    poses: &[Option<DAffine3>],
+    reference: usize,
+    matches: &[BearingMatch],
+    near_depth: f64,
+) -> Option<(Vec<Option<DAffine3>>, f64)> {
+    let r0 = poses.get(reference).copied().flatten()?;
+    // Unposed frames stand at the world camera, where scaling leaves them.
+    let mut world: Vec<DAffine3> = poses
+        .iter()
+        .map(|p| r0.inverse() * p.unwrap_or(r0))
+        .collect();
+    let k = rescale_to_near(&mut world, matches, near_depth)?;
+    let placed = poses.iter().zip(world).map(|(p, w)| p.map(|_| w)).collect();
+    Some((placed, k))
+}
+
 /// What [`polish`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolishReport {
@@ -355,35 +376,62 @@ fn outputs(rel: &[Pose6; 2]) -> [f32; OUTPUTS] {
 mod tests {
     use super::*;
 
-    /// Two cameras see 101 points at depths 2 to 4 in the world camera's frame, the nearest
-    /// 1 % of them (the second) at 2.02; scaled by 0.6, the world comes back to where that
-    /// point is at the depth asked, 3.03: every centre times 1.5 / 0.6.
-    #[test]
-    fn rescale_to_near_places_the_nearest_points_at_the_depth_asked() {
+    /// Two cameras, and their matches of 101 points at depths 2 to 4 in the world camera's
+    /// frame, the nearest 1 % of them (the second) at 2.02.
+    fn two_cameras() -> ([DAffine3; 2], Vec<BearingMatch>) {
         let truth = [
             DAffine3::IDENTITY,
             DAffine3::from_translation(DVec3::new(0.5, 0.1, 0.0)),
         ];
-        let points: Vec<DVec3> = (0..=100)
+        let matches = (0..=100)
             .map(|i| {
                 let f = f64::from(i);
-                DVec3::new(0.02 * f - 1.0, 0.1 * (0.3 * f).cos(), 2.0 + 0.02 * f)
-            })
-            .collect();
-        let matches: Vec<BearingMatch> = points
-            .iter()
-            .map(|p| {
+                let p = DVec3::new(0.02 * f - 1.0, 0.1 * (0.3 * f).cos(), 2.0 + 0.02 * f);
                 BearingMatch::new(
                     [0, 1],
-                    [0, 1].map(|k| truth[k].inverse().transform_point3(*p)),
+                    [0, 1].map(|k| truth[k].inverse().transform_point3(p)),
                 )
             })
             .collect();
+        (truth, matches)
+    }
+
+    /// [`two_cameras`]' world scaled by 0.6 comes back to where their nearest point is at the
+    /// depth asked, 3.03: every centre times 1.5 / 0.6.
+    #[test]
+    fn rescale_to_near_places_the_nearest_points_at_the_depth_asked() {
+        let (truth, matches) = two_cameras();
         let mut world = truth.map(|p| DAffine3::from_translation(0.6 * p.translation));
         let k = rescale_to_near(&mut world, &matches, 3.03).unwrap_or_else(|| panic!("points"));
         assert!((k - 1.5 / 0.6).abs() < 1e-9, "k = {k}");
         for (w, t) in world.iter().zip(&truth) {
             assert!((w.translation - 1.5 * t.translation).length() < 1e-9);
+        }
+    }
+
+    /// [`two_cameras`], known in another world (rotated, moved and 4 times larger, a third
+    /// frame unposed): `known_at_near` brings them back to the world camera's frame at the
+    /// scale that puts the nearest point at 3.03, and leaves the third unposed.
+    #[test]
+    fn known_at_near_expresses_the_poses_in_the_world_camera_at_the_near_scale() {
+        let (truth, matches) = two_cameras();
+        let other = DAffine3::from_rotation_translation(
+            glam::DQuat::from_euler(glam::EulerRot::XYZ, 0.3, -0.2, 1.1),
+            DVec3::new(3.0, -1.0, 2.0),
+        );
+        let known = |t: &DAffine3| Some(other * DAffine3::from_translation(4.0 * t.translation));
+        let poses = [known(&truth[0]), known(&truth[1]), None];
+        let (placed, k) =
+            known_at_near(&poses, 0, &matches, 3.03).unwrap_or_else(|| panic!("points"));
+        assert!((k - 1.5 / 4.0).abs() < 1e-9, "k = {k}");
+        assert!(placed[2].is_none(), "the unposed frame got a pose");
+        for (p, t) in placed.iter().zip(&truth) {
+            let p = p.unwrap_or_else(|| panic!("a posed frame lost its pose"));
+            assert!(
+                (p.translation - 1.5 * t.translation).length() < 1e-9,
+                "{p:?}"
+            );
+            assert!(p.matrix3.abs_diff_eq(glam::DMat3::IDENTITY, 1e-9), "{p:?}");
         }
     }
 }

@@ -147,20 +147,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Process CPU seconds (user + system) from /proc/self/stat, at clock-tick resolution.
+/// Process CPU seconds, every thread's user and system time, to the nanosecond
+/// (`CLOCK_PROCESS_CPUTIME_ID`; /proc/self/stat counts 10 ms ticks, which put a 0.1 s step at
+/// 0.10 or 0.11 s).
+#[expect(unsafe_code, reason = "clock_gettime through libc")]
 fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid timespec that the call writes; the clock id is a constant.
+    if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &raw mut t) } != 0 {
         return f64::NAN;
-    };
-    let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
-    let f: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |i: usize| {
-        f.get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(f64::NAN)
-    };
-    // Fields 14 and 15 of stat; after the comm field they are at 11 and 12.
-    (ticks(11) + ticks(12)) / 100.0
+    }
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }
 
 fn round(v: f64, digits: i32) -> f64 {

@@ -291,6 +291,11 @@ pub(crate) fn backward_level(
     if !available() || !fits(lv) {
         return false;
     }
+    // The scatter writes through a raw pointer at the table's offsets.
+    assert!(
+        grad.as_deref().is_none_or(|g| g.len() == lv.table.len()),
+        "the level's gradient is as long as its table"
+    );
     // SAFETY: the CPU has AVX2 (checked above).
     unsafe { backward_avx2(lv, points, d_enc, lw, (width, col), part, grad) };
     true
@@ -362,11 +367,16 @@ fn backward_avx2(
                 }
             }
             let offsets = b.offsets();
+            let p = g.as_mut_ptr();
             for lane in 0..n {
                 for k in 0..8 {
                     let i = offsets[k][lane] as usize;
-                    g[i] += wa[k][lane];
-                    g[i + 1] += wb[k][lane];
+                    // SAFETY: as in `forward_avx2`, each offset and the next float lie inside
+                    // the level's table, whose length `g` has.
+                    unsafe {
+                        *p.add(i) += wa[k][lane];
+                        *p.add(i + 1) += wb[k][lane];
+                    }
                 }
             }
         }

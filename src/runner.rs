@@ -473,19 +473,8 @@ fn train(
                 let started = world
                     .get_resource::<crate::stages::ingest::ReferencePoses>()
                     .map(|r| {
-                        let s = &setup.setup;
-                        let near = f.pose_net.rescale_near * f64::from(f.ray_batch.near);
-                        // Known poses at the scale that a polish would set.
-                        let scaled = (known && near > 0.0)
-                            .then(|| {
-                                known_at_near(&r.poses, s.reference, &bearing_matches(s), near)
-                            })
-                            .flatten();
-                        if let Some((_, k)) = &scaled {
-                            log::info!("known poses: the world scaled by {k:.3} (rescale_near)");
-                        }
-                        let poses = scaled.map_or_else(|| r.poses.clone(), |(p, _)| p);
-                        fp.start_at(&poses, s.reference)
+                        let poses = start_poses(&r.poses, &setup.setup, f, known);
+                        fp.start_at(&poses, setup.setup.reference)
                     });
                 let needs = if known {
                     "which pose_net.known_poses needs"
@@ -741,6 +730,34 @@ fn civil_from_days(z: i64) -> (i64, u32, u32) {
     let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
     let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
     (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+/// The reference poses that per-frame poses start at: with `known` poses and
+/// `pose_net.rescale_near`, scaled as a polish would scale the world ([`known_at_near`]), since
+/// the reference's units are its own.
+fn start_poses(
+    reference: &[Option<glam::DAffine3>],
+    setup: &crate::train::state::Setup,
+    f: &crate::config::PipelineFile,
+    known: bool,
+) -> Vec<Option<glam::DAffine3>> {
+    let near = f.pose_net.rescale_near * f64::from(f.ray_batch.near);
+    if !known || near <= 0.0 {
+        return reference.to_vec();
+    }
+    match known_at_near(reference, setup.reference, &bearing_matches(setup), near) {
+        Some((poses, k)) => {
+            log::info!("known poses: the world scaled by {k:.3} (rescale_near)");
+            poses
+        }
+        None => {
+            log::warn!(
+                "known poses: no correspondence triangulated, the reference's own scale kept \
+                 (rescale_near)"
+            );
+            reference.to_vec()
+        }
+    }
 }
 
 #[cfg(test)]

@@ -207,27 +207,28 @@ impl Field {
             inputs: Vec::new(),
             raw: Vec::new(),
         };
-        let mut h = enc.clone();
+        // The layers' input: the encoding itself (not a copy of it) until the first layer.
+        let mut h: Option<Vec<f32>> = None;
         for (i, layer) in self.layers.iter().enumerate() {
-            let y = layer.forward(&h);
-            let input = std::mem::take(&mut h);
+            let y = layer.forward(h.as_deref().unwrap_or(&enc));
             if keep {
-                tape.inputs.push(input);
+                tape.inputs.push(h.take().unwrap_or_else(|| enc.clone()));
             }
             if i == depth {
                 tape.raw = y;
                 break;
             }
-            h = relu(&y);
+            let mut next = relu(&y);
             if Self::skips(&self.config, i) {
                 let (w, e) = (self.config.hidden, enc.len() / n.max(1));
                 let mut cat = Vec::with_capacity(n * (w + e));
-                for (hr, er) in h.chunks_exact(w).zip(enc.chunks_exact(e)) {
+                for (hr, er) in next.chunks_exact(w).zip(enc.chunks_exact(e)) {
                     cat.extend_from_slice(er);
                     cat.extend_from_slice(hr);
                 }
-                h = cat;
+                next = cat;
             }
+            h = Some(next);
         }
         tape.enc = enc;
         tape

@@ -28,14 +28,87 @@ pub fn gemm(
     beta: f32,
     out: &mut [f32],
 ) {
-    assert_eq!(a.len(), m * k, "a is not {m}x{k}");
-    assert_eq!(b.len(), k * n, "b is not {k}x{n}");
+    assert_shapes(a, b, (m, k, n));
     assert_eq!(out.len(), m * n, "out is not {m}x{n}");
-    if m == 0 || n == 0 {
-        return;
-    }
     if k == 0 {
         out.iter_mut().for_each(|v| *v *= beta);
+        return;
+    }
+    // SAFETY: `out` is a unique borrow of m*n initialised floats.
+    unsafe {
+        gemm_into(
+            a,
+            a_layout,
+            b,
+            b_layout,
+            (m, k, n),
+            alpha,
+            beta,
+            out.as_mut_ptr(),
+        );
+    }
+}
+
+/// `op(a) (m x k) * op(b) (k x n)` into a new `m x n` matrix, row-major: [`gemm`] with `alpha`
+/// 1 and `beta` 0, without first zeroing the output, which gemm writes whole (a training step's
+/// layer gradients spent about 1 % of its time on that zeroing).
+///
+/// # Panics
+/// When a slice's length does not match its shape.
+pub fn product(
+    a: &[f32],
+    a_layout: Layout,
+    b: &[f32],
+    b_layout: Layout,
+    (m, k, n): (usize, usize, usize),
+) -> Vec<f32> {
+    assert_shapes(a, b, (m, k, n));
+    if k == 0 {
+        return vec![0.0; m * n];
+    }
+    let mut out = Vec::with_capacity(m * n);
+    // SAFETY: `out` has room for m*n floats; with `beta` 0 gemm does not read them, and it
+    // writes every one of them (k > 0), so all m*n are initialised before `set_len`.
+    unsafe {
+        gemm_into(
+            a,
+            a_layout,
+            b,
+            b_layout,
+            (m, k, n),
+            1.0,
+            0.0,
+            out.as_mut_ptr(),
+        );
+        out.set_len(m * n);
+    }
+    out
+}
+
+/// Panics unless `a` holds `m x k` floats and `b` `k x n`.
+fn assert_shapes(a: &[f32], b: &[f32], (m, k, n): (usize, usize, usize)) {
+    assert_eq!(a.len(), m * k, "a is not {m}x{k}");
+    assert_eq!(b.len(), k * n, "b is not {k}x{n}");
+}
+
+/// `out = alpha * op(a) * op(b) + beta * out` through gemm, for `k > 0`.
+///
+/// # Safety
+/// `out` points to `m * n` writable floats that alias neither `a` nor `b`, initialised where
+/// `beta` is not 0.
+#[expect(clippy::too_many_arguments, reason = "the BLAS signature, named")]
+unsafe fn gemm_into(
+    a: &[f32],
+    a_layout: Layout,
+    b: &[f32],
+    b_layout: Layout,
+    (m, k, n): (usize, usize, usize),
+    alpha: f32,
+    beta: f32,
+    out: *mut f32,
+) {
+    assert_shapes(a, b, (m, k, n));
+    if m == 0 || n == 0 {
         return;
     }
     let (rsa, csa) = match a_layout {
@@ -46,17 +119,18 @@ pub fn gemm(
         Layout::Normal => (n as isize, 1),
         Layout::Transposed => (1, k as isize),
     };
-    // SAFETY: the asserts above give `a` exactly m*k elements, `b` k*n and `out` m*n. With the
-    // strides chosen for each layout, every index gemm forms, i*rs + j*cs for i, j inside the
-    // operand's shape, lies in 0..len of its slice. `out` is a unique borrow, so it aliases
-    // neither input. gemm's `dst = alpha dst + beta lhs rhs` names the scales the other way
-    // round from BLAS; `read_dst` is false when `beta` is 0, so `out` may hold anything.
+    // SAFETY: the asserts above give `a` exactly m*k elements and `b` k*n, and the caller
+    // gives `out` m*n. With the strides chosen for each layout, every index gemm forms, i*rs +
+    // j*cs for i, j inside the operand's shape, lies in 0..len of its operand. `out` aliases
+    // neither input (the caller's promise). gemm's `dst = alpha dst + beta lhs rhs` names the
+    // scales the other way round from BLAS; `read_dst` is false when `beta` is 0, so `out`
+    // may hold anything then.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            out.as_mut_ptr(),
+            out,
             1,
             n as isize,
             beta != 0.0,
@@ -140,6 +214,13 @@ mod tests {
                     want + 0.5
                 );
             }
+            let fresh = product(&a, la, &b, lb, (m, k, n));
+            let mut zeroed = vec![0.0; m * n];
+            gemm(&a, la, &b, lb, m, k, n, 1.0, 0.0, &mut zeroed);
+            assert_eq!(
+                fresh, zeroed,
+                "{la:?} {lb:?}: product differs from gemm into zeros"
+            );
         }
     }
 }

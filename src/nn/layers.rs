@@ -4,7 +4,7 @@
 //! respect to the outputs, and returns the gradients with respect to the inputs and
 //! the parameters. Every one is checked against central finite differences below.
 
-use super::gemm::{Layout, gemm};
+use super::gemm::{Layout, gemm, product};
 
 /// A dense layer `y = x W + b`, `W` stored `inputs x outputs` row-major.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -67,38 +67,25 @@ impl Dense {
     /// `dx = dy W^T` alone, for a backward pass that needs no parameter gradient.
     pub fn backward_input(&self, dy: &[f32]) -> Vec<f32> {
         let rows = dy.len() / self.outputs;
-        let mut input = vec![0.0; rows * self.inputs];
-        gemm(
+        product(
             dy,
             Layout::Normal,
             &self.weight,
             Layout::Transposed,
-            rows,
-            self.outputs,
-            self.inputs,
-            1.0,
-            0.0,
-            &mut input,
-        );
-        input
+            (rows, self.outputs, self.inputs),
+        )
     }
 
     /// `dx = dy W^T`, `dW = x^T dy`, `db = sum over rows of dy`.
     pub fn backward(&self, x: &[f32], dy: &[f32]) -> DenseGrad {
         let rows = x.len() / self.inputs;
         let input = self.backward_input(dy);
-        let mut weight = vec![0.0; self.inputs * self.outputs];
-        gemm(
+        let weight = product(
             x,
             Layout::Transposed,
             dy,
             Layout::Normal,
-            self.inputs,
-            rows,
-            self.outputs,
-            1.0,
-            0.0,
-            &mut weight,
+            (self.inputs, rows, self.outputs),
         );
         let mut bias = vec![0.0; self.outputs];
         for row in dy.chunks_exact(self.outputs) {

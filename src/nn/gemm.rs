@@ -34,7 +34,8 @@ pub fn gemm(
         out.iter_mut().for_each(|v| *v *= beta);
         return;
     }
-    // SAFETY: `out` is a unique borrow of m*n initialised floats.
+    // SAFETY: the shapes of `a` and `b` are asserted above; `out` is a unique borrow of m*n
+    // initialised floats.
     unsafe {
         gemm_into(
             a,
@@ -67,8 +68,9 @@ pub fn product(
         return vec![0.0; m * n];
     }
     let mut out = Vec::with_capacity(m * n);
-    // SAFETY: `out` has room for m*n floats; with `beta` 0 gemm does not read them, and it
-    // writes every one of them (k > 0), so all m*n are initialised before `set_len`.
+    // SAFETY: the shapes of `a` and `b` are asserted above; `out` has room for m*n floats;
+    // with `beta` 0 gemm does not read them, and it writes every one of them (k > 0), so all
+    // m*n are initialised before `set_len`.
     unsafe {
         gemm_into(
             a,
@@ -94,8 +96,8 @@ fn assert_shapes(a: &[f32], b: &[f32], (m, k, n): (usize, usize, usize)) {
 /// `out = alpha * op(a) * op(b) + beta * out` through gemm, for `k > 0`.
 ///
 /// # Safety
-/// `out` points to `m * n` writable floats that alias neither `a` nor `b`, initialised where
-/// `beta` is not 0.
+/// `a` holds `m x k` floats and `b` `k x n` (the callers' [`assert_shapes`]); `out` points to
+/// `m * n` writable floats that alias neither `a` nor `b`, initialised where `beta` is not 0.
 #[expect(clippy::too_many_arguments, reason = "the BLAS signature, named")]
 unsafe fn gemm_into(
     a: &[f32],
@@ -107,7 +109,6 @@ unsafe fn gemm_into(
     beta: f32,
     out: *mut f32,
 ) {
-    assert_shapes(a, b, (m, k, n));
     if m == 0 || n == 0 {
         return;
     }
@@ -119,12 +120,12 @@ unsafe fn gemm_into(
         Layout::Normal => (n as isize, 1),
         Layout::Transposed => (1, k as isize),
     };
-    // SAFETY: the asserts above give `a` exactly m*k elements and `b` k*n, and the caller
-    // gives `out` m*n. With the strides chosen for each layout, every index gemm forms, i*rs +
-    // j*cs for i, j inside the operand's shape, lies in 0..len of its operand. `out` aliases
-    // neither input (the caller's promise). gemm's `dst = alpha dst + beta lhs rhs` names the
-    // scales the other way round from BLAS; `read_dst` is false when `beta` is 0, so `out`
-    // may hold anything then.
+    // SAFETY: the caller gives `a` exactly m*k elements, `b` k*n and `out` m*n. With the
+    // strides chosen for each layout, every index gemm forms, i*rs + j*cs for i, j inside the
+    // operand's shape, lies in 0..len of its operand. `out` aliases neither input (the
+    // caller's promise). gemm's `dst = alpha dst + beta lhs rhs` names the scales the other
+    // way round from BLAS; `read_dst` is false when `beta` is 0, so `out` may hold anything
+    // then.
     unsafe {
         gemm::gemm(
             m,

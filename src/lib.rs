@@ -50,8 +50,31 @@ pub fn retain_freed_memory() {
     }
 }
 
+/// The process's peak resident set size in bytes (`VmHWM` of `/proc/self/status`), where the
+/// system gives it (Linux); the runs log it with their timing.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    parse_vm_hwm(&status)
+}
+
+fn parse_vm_hwm(status: &str) -> Option<u64> {
+    let line = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?;
+    let kb = line.trim().strip_suffix("kB")?.trim().parse::<u64>().ok()?;
+    Some(kb * 1024)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_peak_rss_is_read_from_vm_hwm() {
+        let status =
+            "Name:\tsanerf-run\nVmPeak:\t  900 kB\nVmHWM:\t  123456 kB\nVmRSS:\t 1000 kB\n";
+        assert_eq!(super::parse_vm_hwm(status), Some(123_456 * 1024));
+        assert_eq!(super::parse_vm_hwm("VmRSS:\t 1000 kB\n"), None);
+        #[cfg(target_os = "linux")]
+        assert!(super::peak_rss_bytes().is_some_and(|b| b > 0));
+    }
+
     #[test]
     #[expect(unsafe_code, reason = "reading mimalloc options is an FFI call")]
     fn the_purge_delay_option_is_the_one_mimalloc_documents() {

@@ -537,13 +537,18 @@ fn train(
         }
     }
     bar.finish_and_clear();
+    let done = world.resource::<training::Trainer>().0.step;
+    log::info!(
+        "training: steps {start}..{done} in {:.1} min, peak RSS {}",
+        began.elapsed().as_secs_f64() / 60.0,
+        crate::peak_rss_bytes().map_or("unknown".into(), |b| format!("{:.2} GB", b as f64 / 1e9))
+    );
     let writer = world.resource_mut::<training::TrainLog>().0.take();
     // On an error the writer is dropped: mcap writes the footer; every mark before the
     // error stays readable.
     if let Some(w) = writer
         && outcome.is_ok()
     {
-        let done = world.resource::<training::Trainer>().0.step;
         let ckpt = checkpoint_name(done);
         world
             .resource_mut::<McapLog>()

@@ -364,7 +364,14 @@ impl Field {
         let depth = self.layers.len() - 1;
         let enc_width = tape.enc.len() / n.max(1);
         let mut dense = vec![Vec::new(); 2 * self.layers.len()];
-        let mut d_enc = vec![0.0; tape.enc.len()];
+        // The skip connection's part of the encoding's gradient (the mlp field); none without
+        // one, where the first layer's input gradient is the whole of it.
+        let skip = (0..depth).any(|i| Self::skips(&self.config, i));
+        let mut d_enc = if skip {
+            vec![0.0; tape.enc.len()]
+        } else {
+            Vec::new()
+        };
         for i in (0..=depth).rev() {
             if i < depth {
                 if Self::skips(&self.config, i) {
@@ -399,7 +406,11 @@ impl Field {
                 d = self.layers[i].backward_input(&d);
             }
         }
-        d_enc.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
+        if skip {
+            d_enc.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
+        } else {
+            d_enc = d;
+        }
         let d_points = match &self.grid {
             _ if wanted == Wanted::Params => Vec::new(),
             Some(_) if wanted == Wanted::Deferred => Vec::new(),

@@ -116,14 +116,15 @@ struct Coefficients {
     inv_sqrt_bc2: f32,
 }
 
-/// The element updates of one chunk. Written once as [`update`]; where the CPU has AVX it runs
+/// The element updates of one chunk. Written once as [`update`]; where the CPU has AVX (and
+/// `SANERF_SCALAR=1` does not keep the baseline, as for the other SIMD kernels) it runs
 /// compiled for AVX, 8 lanes where the baseline has 4 (measured: 4.8 M parameters, one thread,
 /// 6.7 ms a step with the three divisions, 4.8 ms with one, 3.6 ms with one and AVX). There is
 /// no fused multiply-add in either (Rust contracts none), and each operation rounds as IEEE
 /// 754 says, so the two give the same bits (`avx_update_is_the_baseline_update_bit_for_bit`).
 fn update_chunk(k: &Coefficients, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
+    if super::simd() && std::arch::is_x86_feature_detected!("avx") {
         // SAFETY: the CPU has AVX (checked above).
         #[expect(unsafe_code, reason = "calling a function compiled for AVX")]
         unsafe {

@@ -259,6 +259,9 @@ pub fn frame_transforms(
     }
 }
 
+/// The RMS residual in pixels above which a polish's end is logged as a warning.
+const POLISH_WARN_PX: f64 = 1.0;
+
 /// Before the step's forward pass, at `epipolar_every`: the epipolar polish of the per-frame
 /// poses ([`polish`]), or of the pose net's ([`polish_net`]), with the Adam momentum of the
 /// poses cleared.
@@ -278,7 +281,18 @@ fn epipolar_polish_system(
     let rescaled = |scale: Option<f64>| match (near_depth, scale) {
         (None, _) => String::new(),
         (Some(_), Some(k)) => format!("; the world scaled by {k:.3}"),
-        (Some(_), None) => "; no correspondence triangulated, the scale kept".into(),
+        (Some(_), None) => "; no plausible triangulation, the scale kept".into(),
+    };
+    let check = |rms: f64| {
+        if rms > POLISH_WARN_PX {
+            log::warn!(
+                "step {}: the epipolar polish ended at {rms:.3} px RMS, above {POLISH_WARN_PX} \
+                 px: the poses are not at a consistent geometry (fern's and Herz-Jesu-P8's end \
+                 at 0.27 px). From the random start the method has reached views within 21 \
+                 degrees of their mean (Herz-Jesu-P8), not views up to 59 (fountain-P11)",
+                step.0
+            );
+        }
     };
     let matches = bearing_matches(s);
     let state = &mut trainer.0;
@@ -325,6 +339,7 @@ fn epipolar_polish_system(
             r.fit_rms.1,
             rescaled(r.scale)
         );
+        check(r.solve.rms_px_after);
         return;
     };
     let settings = (cfg.epipolar_huber_px, cfg.epipolar_steps);
@@ -340,6 +355,7 @@ fn epipolar_polish_system(
         r.solve.steps,
         rescaled(r.scale)
     );
+    check(r.solve.rms_px_after);
 }
 
 fn pose_net_system(

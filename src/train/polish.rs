@@ -40,6 +40,14 @@ const NEAR_QUANTILE: f64 = 0.01;
 /// The least angle between a match's rays for its point to count in [`rescale_to_near`].
 const MIN_PARALLAX_DEG: f64 = 1.0;
 
+/// The largest factor (or its inverse) by which [`rescale_to_near`] scales the world. From the
+/// per-frame start the first polish scaled fern's and Herz-Jesu-P8's worlds by 1-3, and the
+/// reference poses of Herz-Jesu-P8 (metres) by 0.12; on fountain-P11, whose views span 108
+/// degrees, training from the random start stalled 80-100 degrees off and the polish's
+/// triangulations put the nearest points at 3e-7 of the near plane: a factor of 3.8e6, after
+/// which the loss was 4.6e9.
+const MAX_RESCALE: f64 = 1e3;
+
 /// The camera-frame bearing of pixel `px` of frame `frame`.
 fn pixel_bearing(setup: &Setup, frame: usize, px: [f32; 2]) -> DVec3 {
     camera_direction(&setup.cameras[frame], px[0], px[1]).as_dvec3()
@@ -187,6 +195,9 @@ fn solve_frames(
 /// surfaces spread over more of NDC's depth, and so training lets the baselines grow until the
 /// nearest surfaces reach the near plane, where the rays no longer sample them: on fern
 /// (504x378, 14000 steps) 18 % of COLMAP's points lay in front of it at the run's scale.
+///
+/// `None`, with `world` unchanged, where no match triangulates or the factor would pass
+/// [`MAX_RESCALE`] (the poses are then far from any consistent geometry).
 pub fn rescale_to_near(
     world: &mut [DAffine3],
     matches: &[BearingMatch],
@@ -194,6 +205,9 @@ pub fn rescale_to_near(
 ) -> Option<f64> {
     let depth = depth_quantile(world, matches, NEAR_QUANTILE, MIN_PARALLAX_DEG)?;
     let k = near_depth / depth;
+    if !(1.0 / MAX_RESCALE..=MAX_RESCALE).contains(&k) {
+        return None;
+    }
     for pose in world.iter_mut() {
         pose.translation *= k;
     }
@@ -407,6 +421,20 @@ mod tests {
         for (w, t) in world.iter().zip(&truth) {
             assert!((w.translation - 1.5 * t.translation).length() < 1e-9);
         }
+    }
+
+    /// A world whose nearest points would have to grow 1.5e6 times to reach the depth asked
+    /// is left as it was.
+    #[test]
+    fn rescale_to_near_refuses_an_implausible_factor() {
+        let (truth, matches) = two_cameras();
+        let small = truth.map(|p| DAffine3::from_translation(1e-6 * p.translation));
+        let mut world = small;
+        assert_eq!(rescale_to_near(&mut world, &matches, 3.03), None);
+        assert_eq!(world, small);
+        let mut world = small;
+        let k = rescale_to_near(&mut world, &matches, 3.03e-4);
+        assert!(k.is_some_and(|k| (k - 150.0).abs() < 1e-6), "{k:?}");
     }
 
     /// [`two_cameras`], known in another world (rotated, moved and 4 times larger, a third

@@ -288,8 +288,9 @@ fn epipolar_polish_system(
             log::warn!(
                 "step {}: the epipolar polish ended at {rms:.3} px RMS, above {POLISH_WARN_PX} \
                  px: the poses are not at a consistent geometry (fern's polishes end at 0.36 \
-                 px, Herz-Jesu-P8's at 0.27). From the random start the method has reached views within 21 \
-                 degrees of their mean (Herz-Jesu-P8), not views up to 59 (fountain-P11)",
+                 px, Herz-Jesu-P8's at 0.27). From the random start the method has reached \
+                 views within 21 degrees of their mean (Herz-Jesu-P8), not views up to 59 \
+                 (fountain-P11)",
                 step.0
             );
         }

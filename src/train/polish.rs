@@ -203,21 +203,29 @@ pub fn rescale_to_near(
     matches: &[BearingMatch],
     near_depth: f64,
 ) -> Option<f64> {
-    let depth = depth_quantile(world, matches, NEAR_QUANTILE, MIN_PARALLAX_DEG)?;
-    let k = near_depth / depth;
-    if !(1.0 / MAX_RESCALE..=MAX_RESCALE).contains(&k) {
-        return None;
-    }
+    let k = near_factor(world, matches, near_depth)?;
+    (1.0 / MAX_RESCALE..=MAX_RESCALE)
+        .contains(&k)
+        .then(|| scale_world(world, k))
+}
+
+/// The factor that puts the nearest [`NEAR_QUANTILE`] of `matches`' points at `near_depth`.
+fn near_factor(world: &[DAffine3], matches: &[BearingMatch], near_depth: f64) -> Option<f64> {
+    depth_quantile(world, matches, NEAR_QUANTILE, MIN_PARALLAX_DEG).map(|d| near_depth / d)
+}
+
+/// Scales every camera centre by `k` about the world's origin; gives `k`.
+fn scale_world(world: &mut [DAffine3], k: f64) -> f64 {
     for pose in world.iter_mut() {
         pose.translation *= k;
     }
-    Some(k)
+    k
 }
 
 /// `poses` (the scene's reference poses, where given) in the world camera's frame, scaled
 /// there as [`rescale_to_near`] scales a polished world, since the reference reconstruction's
-/// units are its own; with the factor. `None` where the world camera has no pose or no match
-/// triangulates.
+/// units are its own (so the factor is not bounded as a polish's is); with the factor. `None`
+/// where the world camera has no pose or no match triangulates.
 pub fn known_at_near(
     poses: &[Option<DAffine3>],
     reference: usize,
@@ -230,7 +238,8 @@ pub fn known_at_near(
         .iter()
         .map(|p| r0.inverse() * p.unwrap_or(r0))
         .collect();
-    let k = rescale_to_near(&mut world, matches, near_depth)?;
+    let k = near_factor(&world, matches, near_depth)?;
+    scale_world(&mut world, k);
     let placed = poses.iter().zip(world).map(|(p, w)| p.map(|_| w)).collect();
     Some((placed, k))
 }
@@ -435,6 +444,19 @@ mod tests {
         let mut world = small;
         let k = rescale_to_near(&mut world, &matches, 3.03e-4);
         assert!(k.is_some_and(|k| (k - 150.0).abs() < 1e-6), "{k:?}");
+    }
+
+    /// Reference poses in units 1e5 times the world's (a factor the polish would refuse) are
+    /// still brought to the near scale: their units are their own.
+    #[test]
+    fn known_at_near_takes_any_factor() {
+        let (truth, matches) = two_cameras();
+        let poses = truth.map(|t| Some(DAffine3::from_translation(1e5 * t.translation)));
+        let (placed, k) =
+            known_at_near(&poses, 0, &matches, 3.03).unwrap_or_else(|| panic!("points"));
+        assert!((k - 1.5e-5).abs() < 1e-15, "k = {k}");
+        let p = placed[1].unwrap_or_else(|| panic!("a posed frame lost its pose"));
+        assert!((p.translation - 1.5 * truth[1].translation).length() < 1e-9);
     }
 
     /// [`two_cameras`], known in another world (rotated, moved and 4 times larger, a third

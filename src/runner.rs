@@ -18,7 +18,7 @@ use crate::stages::metrics::load_checkpoint;
 use crate::stages::{
     PipelineError, RunPlan, RunStatus, Stage, ingest, reference_frame, sift_triplets, training,
 };
-use crate::train::polish::{bearing_matches, known_at_near};
+use crate::train::polish::{bearing_matches, known_at_near, rescale_to_near};
 use crate::train::state::TrainState;
 
 /// Name of the lock file in a run folder.
@@ -490,6 +490,10 @@ fn train(
                     return Err(stage_err(Stage::PoseNet)(PipelineError::Train { why }));
                 }
             }
+            if f.pose_net.start == crate::stages::pose_net::PoseStart::Sfm {
+                start_from_sfm(&mut fp, &setup.setup, f)
+                    .map_err(|why| stage_err(Stage::PoseNet)(PipelineError::Train { why }))?;
+            }
             state.frame_poses = Some(fp);
         }
     }
@@ -735,6 +739,53 @@ fn civil_from_days(z: i64) -> (i64, u32, u32) {
     let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
     let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
     (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+/// Moves per-frame poses `fp` to the start of [`crate::train::sfm_start`], then scales the world
+/// as a polish does where `pose_net.rescale_near` is set. Views it cannot register keep their
+/// random start, with a warning.
+fn start_from_sfm(
+    fp: &mut crate::train::state::FramePoses,
+    setup: &crate::train::state::Setup,
+    f: &crate::config::PipelineFile,
+) -> Result<(), String> {
+    let s = crate::train::sfm_start::sfm_start(setup)
+        .map_err(|e| format!("pose_net.start = \"sfm\": {e}"))?;
+    log::info!(
+        "sfm start: the reference camera {} and camera {} from the essential matrix ({} of {} \
+         correspondences); {} more cameras by PnP",
+        setup.reference,
+        s.partner.frame,
+        s.partner.inliers,
+        s.partner.matches,
+        s.registered.len(),
+    );
+    for p in &s.resected {
+        log::info!(
+            "sfm start: camera {} by PnP, {} of {} 2D-3D matches inliers",
+            p.frame,
+            p.inliers,
+            p.matches
+        );
+    }
+    let mut world: Vec<glam::DAffine3> = Vec::with_capacity(s.poses.len());
+    for (k, p) in s.poses.iter().enumerate() {
+        if p.is_none() && !setup.is_test[k] {
+            log::warn!("sfm start: camera {k} not registered; it keeps its random start");
+        }
+        world.push(p.unwrap_or_else(|| crate::geom::affine_f64(&fp.pose(k).affine())));
+    }
+    let near = f.pose_net.rescale_near * f64::from(f.ray_batch.near);
+    if near > 0.0 {
+        match rescale_to_near(&mut world, &bearing_matches(setup), near) {
+            Some(k) => log::info!("sfm start: the world scaled by {k:.3} (rescale_near)"),
+            None => log::warn!("sfm start: no plausible triangulation, the scale kept"),
+        }
+    }
+    let placed: Vec<_> = world.into_iter().map(Some).collect();
+    // Every frame has a pose, so this cannot fail.
+    let _ = fp.start_at(&placed, setup.reference);
+    Ok(())
 }
 
 /// The reference poses that per-frame poses start at: with `known` poses and

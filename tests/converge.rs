@@ -35,9 +35,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{run_ok, temp_dir};
+use common::{PoseErrors, pose_errors, run_ok, temp_dir};
 use sanerf::geom::affine_f64;
-use sanerf::geom::sim3::{path_extent, rotation_angle_deg, trajectory_error};
+use sanerf::geom::sim3::{path_extent, rotation_angle_deg};
 use sanerf::runner::load_run;
 use sanerf::synth::{Scene, SceneSpec};
 use sanerf::train::register::register_unposed;
@@ -83,16 +83,6 @@ checkpoint_every = 1000
 test_views = false
 "#;
 
-/// Pose errors of a run against the scene's truth.
-#[derive(Debug)]
-struct Errors {
-    /// Sim(3) ATE over the camera path's extent.
-    ate_ratio: f64,
-    /// Mean angle between each camera's rotation and the truth, both relative to the reference
-    /// camera (no alignment: the run's world frame is the reference camera's).
-    rotation_deg: f64,
-}
-
 fn train(dir: &Path, extra: &[&str]) -> PathBuf {
     let scene_dir = dir.join("scene");
     if !scene_dir.exists() {
@@ -111,30 +101,8 @@ fn train(dir: &Path, extra: &[&str]) -> PathBuf {
     run
 }
 
-fn errors(run: &Path) -> Errors {
-    let truth = Scene::new(SceneSpec::default()).poses;
-    let loaded = load_run(run).unwrap();
-    let setup = &loaded.setup.setup;
-    let poses = current_poses(&loaded.state, setup);
-    let r0 = truth[setup.reference];
-    let (mut reference, mut estimate, mut angles) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, pose) in poses.iter().enumerate() {
-        let p = pose.unwrap();
-        let e = affine_f64(&p);
-        let r = r0.inverse() * truth[k];
-        angles.push(rotation_angle_deg(&(r.matrix3.transpose() * e.matrix3)));
-        reference.push(r);
-        estimate.push(e);
-    }
-    let centres: Vec<_> = reference.iter().map(|p| p.translation).collect();
-    let extent = path_extent(&centres);
-    let te = trajectory_error(&reference, &estimate).unwrap();
-    let e = Errors {
-        ate_ratio: te.ate_rmse / extent,
-        rotation_deg: angles.iter().sum::<f64>() / angles.len() as f64,
-    };
-    eprintln!("{}: {e:?}, per camera {angles:.2?} deg", run.display());
-    e
+fn errors(run: &Path) -> PoseErrors {
+    pose_errors(run, &Scene::new(SceneSpec::default()).poses)
 }
 
 /// For each trained camera but the reference: its pose registered afresh by PnP against the

@@ -47,9 +47,13 @@ pub struct PoseNetConfig {
     pub kind: PoseModel,
     /// `per_frame`: the start is uniform in +-`spread` for every value (t and Euler radians).
     pub spread: f32,
-    /// `per_frame`: where the poses start: `random` (within `spread`, the method's start) or
-    /// `reference` (the scene's reference poses in the reference camera's frame). A diagnostic:
-    /// how far training moves the true poses measures the bias of the model and its loss.
+    /// `per_frame`: where the poses start: `random` (within `spread`, the method's start),
+    /// `sfm` (from the SIFT correspondences alone, as incremental SfM starts: an essential
+    /// matrix, then PnP view by view, then the epipolar polish and `rescale_near`; ours, for
+    /// views too far apart for the random start; the poses then stay there for
+    /// `epipolar_hold` steps) or `reference` (the scene's reference poses in the reference
+    /// camera's frame; a diagnostic: how far training moves the true poses measures the bias
+    /// of the model and its loss).
     pub start: PoseStart,
     /// Diagnostic: train the field at the scene's reference poses (expressed in the reference
     /// camera's frame) instead of the pose net's, as posed NeRF does. Needs reference poses
@@ -119,6 +123,8 @@ pub enum PoseStart {
     Random,
     /// The scene's reference poses (which it must have).
     Reference,
+    /// From the SIFT correspondences alone ([`crate::train::sfm_start`]).
+    Sfm,
 }
 
 /// What represents the poses.
@@ -141,8 +147,12 @@ impl PoseNetConfig {
             && (self.epipolar_until == 0 || step <= self.epipolar_until)
     }
 
-    /// Whether `step` leaves the poses where the last epipolar polish put them.
+    /// Whether `step` leaves the poses where the last epipolar polish (or the `sfm` start) put
+    /// them.
     pub fn holds_poses_at(&self, step: u64) -> bool {
+        if self.start == PoseStart::Sfm && step < self.epipolar_hold {
+            return true;
+        }
         self.epipolar_every > 0
             && step % self.epipolar_every < self.epipolar_hold
             && self.polishes_at(step - step % self.epipolar_every)
@@ -177,10 +187,10 @@ impl PoseNetConfig {
             self.rescale_near,
             Bound::NonNegative,
         )?;
-        if self.start == PoseStart::Reference && self.kind != PoseModel::PerFrame {
+        if self.start != PoseStart::Random && self.kind != PoseModel::PerFrame {
             return Err((
                 "pose_net.start".into(),
-                "\"reference\" needs pose_net.kind = \"per_frame\"".into(),
+                "anything but \"random\" needs pose_net.kind = \"per_frame\"".into(),
             ));
         }
         if self.known_poses && self.kind != PoseModel::PerFrame {

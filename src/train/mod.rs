@@ -8,5 +8,6 @@ pub mod polish;
 pub mod rays;
 pub mod refine;
 pub mod register;
+pub mod sfm_start;
 pub mod state;
 pub mod step;

@@ -8,7 +8,10 @@ use std::process::{Command, Output};
 
 use glam::{DAffine3, DMat3, DQuat, DVec3};
 use sanerf::formats::npy::{Array2, encode_npy_2d};
-use sanerf::geom::{Pinhole, rows_from_affine};
+use sanerf::geom::sim3::{path_extent, rotation_angle_deg, trajectory_error};
+use sanerf::geom::{Pinhole, affine_f64, rows_from_affine};
+use sanerf::runner::load_run;
+use sanerf::train::state::current_poses;
 
 /// A synthetic scene: images plus the truth.
 pub struct Synthetic {
@@ -300,4 +303,41 @@ pub fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     }
     out.sort();
     out
+}
+
+/// Pose errors of a run against the scene's truth.
+#[derive(Debug)]
+pub struct PoseErrors {
+    /// Sim(3) ATE over the camera path's extent.
+    pub ate_ratio: f64,
+    /// Mean angle between each camera's rotation and the truth, both relative to the reference
+    /// camera (no alignment: the run's world frame is the reference camera's).
+    pub rotation_deg: f64,
+}
+
+/// The pose errors of the run in `run` (its latest checkpoint) against `truth`
+/// (world_from_camera per frame), printed with each camera's angle.
+pub fn pose_errors(run: &Path, truth: &[DAffine3]) -> PoseErrors {
+    let loaded = load_run(run).unwrap();
+    let setup = &loaded.setup.setup;
+    let poses = current_poses(&loaded.state, setup);
+    let r0 = truth[setup.reference];
+    let (mut reference, mut estimate, mut angles) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, pose) in poses.iter().enumerate() {
+        let p = pose.unwrap();
+        let e = affine_f64(&p);
+        let r = r0.inverse() * truth[k];
+        angles.push(rotation_angle_deg(&(r.matrix3.transpose() * e.matrix3)));
+        reference.push(r);
+        estimate.push(e);
+    }
+    let centres: Vec<_> = reference.iter().map(|p| p.translation).collect();
+    let extent = path_extent(&centres);
+    let te = trajectory_error(&reference, &estimate).unwrap();
+    let e = PoseErrors {
+        ate_ratio: te.ate_rmse / extent,
+        rotation_deg: angles.iter().sum::<f64>() / angles.len() as f64,
+    };
+    eprintln!("{}: {e:?}, per camera {angles:.2?} deg", run.display());
+    e
 }

@@ -1,0 +1,97 @@
+//! `pose_net.start = "sfm"` (ours, not the paper's): per-frame poses start from the SIFT
+//! correspondences alone, as incremental SfM starts (an essential matrix for the reference
+//! camera and its best partner, then PnP view by view, then two rounds of resection). It is
+//! for views too far apart for the random start.
+//!
+//! The scene is `sanerf::synth`'s, its views spread wider than the convergence test's: 8
+//! views at 160x120, the centres 2 units apart along x (5 times the default's), each turned by
+//! up to 10 degrees about each axis, the nearest sphere 3.2 in front. From the random start
+//! the convergence test's schedule ends 9.2 degrees off in the reference camera's frame (117
+//! after the Sim(3) alignment), ATE 37 % of the path (measured 2026-12-23, not asserted here).
+//!
+//! What is asserted: after one step (the poses held where the start put them), the Sim(3) ATE
+//! is at most 2 % of the camera path's extent and the mean rotation error in the reference
+//! camera's frame at most 1.5 degrees (measured: 1.0 % and 0.65 degrees).
+#![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
+
+mod common;
+
+use common::{pose_errors, run, run_ok, temp_dir};
+use sanerf::synth::{Scene, SceneSpec};
+
+const SPEC: SceneSpec = SceneSpec {
+    views: 8,
+    width: 160,
+    height: 120,
+    baseline: 1.0,
+    max_turn_deg: 10.0,
+    sphere_depth: 3.2,
+    depth_jitter: 0.0,
+    seed: 1,
+};
+
+const PIPELINE: &str = r#"
+[run]
+seed = 0
+steps = 1
+
+[ingest]
+path = "scene"
+test_every = 0
+
+[pose_net]
+kind = "per_frame"
+start = "sfm"
+
+[render]
+coarse_samples = 8
+fine_samples = 8
+
+[render.hash]
+levels = 4
+log2_table = 12
+base_resolution = 8
+max_resolution = 64
+
+[metrics]
+every = 1000
+checkpoint_every = 1000
+test_views = false
+"#;
+
+#[test]
+fn the_sfm_start_poses_views_far_apart() {
+    let dir = temp_dir("sfm_start");
+    let scene = Scene::new(SPEC);
+    scene.write(&dir.join("scene")).unwrap();
+    let pipeline = dir.join("sfm.toml");
+    std::fs::write(&pipeline, PIPELINE).unwrap();
+    let run_dir = dir.join("run");
+    run_ok(&[
+        pipeline.to_str().unwrap(),
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+    ]);
+    let e = pose_errors(&run_dir, &scene.poses);
+    assert!(
+        e.ate_ratio <= 0.02 && e.rotation_deg <= 1.5,
+        "from the sfm start: ATE {:.2} % of the path (at most 2 %), mean rotation {:.2} deg (at \
+         most 1.5)",
+        100.0 * e.ate_ratio,
+        e.rotation_deg
+    );
+
+    // The paper's CNN has no per-frame poses to start.
+    let out = run(&[
+        pipeline.to_str().unwrap(),
+        "--run-dir",
+        dir.join("cnn").to_str().unwrap(),
+        "--set",
+        "pose_net.kind=\"cnn\"",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("pose_net.start"),
+        "{stderr}"
+    );
+}

@@ -269,7 +269,9 @@ pub fn frame_transforms(
     }
 }
 
-/// The RMS residual in pixels above which a polish's end is logged as a warning.
+/// The RMS residual in pixels above which a polish's end is logged as a warning (2026-12-23:
+/// fern's polishes ended at 0.36 px, Herz-Jesu-P8's at 0.27, flower's first at 0.34; from the
+/// random start fountain-P11's first ended at 1.3 and dtu_scan24's at 2.5).
 const POLISH_WARN_PX: f64 = 1.0;
 
 /// Before the step's forward pass, at `epipolar_every`: the epipolar polish of the per-frame
@@ -297,10 +299,9 @@ fn epipolar_polish_system(
         if rms > POLISH_WARN_PX {
             log::warn!(
                 "step {}: the epipolar polish ended at {rms:.3} px RMS, above {POLISH_WARN_PX} \
-                 px: the poses are not at a consistent geometry (fern's polishes end at 0.36 \
-                 px, Herz-Jesu-P8's at 0.27). From the random start the method has reached \
-                 views within 21 degrees of their mean (Herz-Jesu-P8), not views up to 59 \
-                 (fountain-P11)",
+                 px: the poses are not at a consistent geometry. The random start reaches \
+                 views that lie close together (README, \"The other scenes\"); for views far \
+                 apart, try pose_net.start = \"sfm\"",
                 step.0
             );
         }

@@ -204,9 +204,11 @@ pub fn rescale_to_near(
     near_depth: f64,
 ) -> Option<f64> {
     let k = near_factor(world, matches, near_depth)?;
-    (1.0 / MAX_RESCALE..=MAX_RESCALE)
-        .contains(&k)
-        .then(|| scale_world(world, k))
+    if !(1.0 / MAX_RESCALE..=MAX_RESCALE).contains(&k) {
+        return None;
+    }
+    scale_world(world, k);
+    Some(k)
 }
 
 /// The factor that puts the nearest [`NEAR_QUANTILE`] of `matches`' points at `near_depth`.
@@ -214,12 +216,11 @@ fn near_factor(world: &[DAffine3], matches: &[BearingMatch], near_depth: f64) ->
     depth_quantile(world, matches, NEAR_QUANTILE, MIN_PARALLAX_DEG).map(|d| near_depth / d)
 }
 
-/// Scales every camera centre by `k` about the world's origin; gives `k`.
-fn scale_world(world: &mut [DAffine3], k: f64) -> f64 {
+/// Scales every camera centre by `k` about the world's origin.
+fn scale_world(world: &mut [DAffine3], k: f64) {
     for pose in world.iter_mut() {
         pose.translation *= k;
     }
-    k
 }
 
 /// `poses` (the scene's reference poses, where given) in the world camera's frame, scaled

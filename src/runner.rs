@@ -762,7 +762,7 @@ fn start_from_sfm(
     );
     for p in &s.resected {
         log::info!(
-            "sfm start: camera {} by PnP, {} of {} 2D-3D matches inliers",
+            "sfm start: camera {} resected by PnP, {} of {} 2D-3D matches inliers",
             p.frame,
             p.inliers,
             p.matches

@@ -49,7 +49,7 @@ pub struct PoseNetConfig {
     pub spread: f32,
     /// `per_frame`: where the poses start: `random` (within `spread`, the method's start),
     /// `sfm` (from the SIFT correspondences alone, as incremental SfM starts: an essential
-    /// matrix, then PnP view by view, then the epipolar polish and `rescale_near`; ours, for
+    /// matrix, then PnP view by view, then resection and `rescale_near`; ours, for
     /// views too far apart for the random start; the poses then stay there for
     /// `epipolar_hold` steps) or `reference` (the scene's reference poses in the reference
     /// camera's frame; a diagnostic: how far training moves the true poses measures the bias
@@ -191,6 +191,14 @@ impl PoseNetConfig {
             return Err((
                 "pose_net.start".into(),
                 "anything but \"random\" needs pose_net.kind = \"per_frame\"".into(),
+            ));
+        }
+        if self.known_poses && self.start == PoseStart::Sfm {
+            return Err((
+                "pose_net.start".into(),
+                "\"sfm\" cannot start known poses (pose_net.known_poses), which start at the \
+                 reference"
+                    .into(),
             ));
         }
         if self.known_poses && self.kind != PoseModel::PerFrame {
@@ -444,6 +452,34 @@ pub fn add_to(schedule: &mut Schedule) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The sfm start needs per-frame poses, does not mix with known poses, and holds the
+    /// poses for `epipolar_hold` steps from step 0.
+    #[test]
+    fn the_sfm_start_is_validated_and_held() {
+        let sfm = PoseNetConfig {
+            kind: PoseModel::PerFrame,
+            start: PoseStart::Sfm,
+            epipolar_hold: 10,
+            ..PoseNetConfig::default()
+        };
+        assert_eq!(sfm.validate(), Ok(()));
+        let held: Vec<u64> = (0..50).filter(|&s| sfm.holds_poses_at(s)).collect();
+        assert_eq!(held, (0..10).collect::<Vec<u64>>());
+        for bad in [
+            PoseNetConfig {
+                kind: PoseModel::Cnn,
+                ..sfm.clone()
+            },
+            PoseNetConfig {
+                known_poses: true,
+                ..sfm.clone()
+            },
+        ] {
+            let err = bad.validate().unwrap_err();
+            assert_eq!(err.0, "pose_net.start", "{err:?}");
+        }
+    }
 
     #[test]
     fn the_polish_schedule_stops_at_epipolar_until_and_holds_only_after_a_polish() {

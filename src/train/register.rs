@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 
-use glam::{Affine3A, Mat3, Vec3};
+use glam::{Affine3A, DMat3, DVec3, Vec3};
 use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
@@ -136,15 +136,8 @@ pub fn solve_pnp(
     .map_err(cv)?;
     let mut rmat = Mat::default();
     opencv::calib3d::rodrigues(&rvec, &mut rmat, &mut opencv::core::no_array()).map_err(cv)?;
-    let at = |m: &Mat, r: i32, c: i32| m.at_2d::<f64>(r, c).map(|v| *v as f32).map_err(cv);
-    let mut cols = [[0.0f32; 3]; 3];
-    for (c, col) in cols.iter_mut().enumerate() {
-        for (r, v) in col.iter_mut().enumerate() {
-            *v = at(&rmat, r as i32, c as i32)?;
-        }
-    }
-    let r = Mat3::from_cols_array_2d(&cols);
-    let t = Vec3::new(at(&tvec, 0, 0)?, at(&tvec, 1, 0)?, at(&tvec, 2, 0)?);
+    let (r, t) = rotation_translation(&rmat, &tvec).map_err(cv)?;
+    let (r, t) = (r.as_mat3(), t.as_vec3());
     // PnP gives camera_from_world = [R | t].
     let world_from_camera = Affine3A::from_mat3_translation(r.transpose(), -(r.transpose() * t));
     Ok(Registration {
@@ -152,6 +145,23 @@ pub fn solve_pnp(
         matches: n,
         inliers: keep.len(),
     })
+}
+
+/// OpenCV's 3x3 rotation and 3x1 translation (`f64` matrices, as `solvePnP` after `Rodrigues`
+/// and `recoverPose` give them).
+///
+/// # Errors
+/// Where a matrix is smaller or not `f64`.
+pub fn rotation_translation(r: &Mat, t: &Mat) -> opencv::Result<(DMat3, DVec3)> {
+    let at = |m: &Mat, row: usize, col: usize| m.at_2d::<f64>(row as i32, col as i32).copied();
+    let mut cols = [[0.0f64; 3]; 3];
+    for (c, col) in cols.iter_mut().enumerate() {
+        for (row, v) in col.iter_mut().enumerate() {
+            *v = at(r, row, c)?;
+        }
+    }
+    let t = DVec3::new(at(t, 0, 0)?, at(t, 1, 0)?, at(t, 2, 0)?);
+    Ok((DMat3::from_cols_array_2d(&cols), t))
 }
 
 /// The field's expected world point along the ray of each pixel of `camera` at `pose`:

@@ -23,14 +23,14 @@
 //! or templeRing, whose first polish ends 80-170 degrees off. Nothing here trains or reads the
 //! field.
 
-use std::collections::HashMap;
 use std::collections::hash_map::Entry;
+use std::collections::{HashMap, HashSet};
 
-use glam::{DAffine3, DMat3, DVec3, Vec3};
+use glam::{DAffine3, DVec3, Vec3};
 use opencv::core::{Mat, Point2d, Vector};
 use opencv::prelude::*;
 
-use super::register::solve_pnp;
+use super::register::{rotation_translation, solve_pnp};
 use super::state::Setup;
 use crate::geom::affine_f64;
 use crate::geom::triangulate::midpoint;
@@ -101,7 +101,9 @@ pub enum SfmError {
     Pair(String),
 }
 
-/// Normalised image coordinates of pixel `px` of frame `frame` (OpenCV pixel centres).
+/// Normalised image coordinates of pixel `px` of frame `frame` (OpenCV pixel centres), in
+/// `f64` throughout: [`super::polish`]'s bearing rounds through `f32`, which on Herz-Jesu-P8
+/// changed RANSAC's inliers and the start (2.13 -> 2.27 degrees aligned).
 fn normalised(setup: &Setup, frame: usize, px: [f32; 2]) -> DVec3 {
     let c = &setup.cameras[frame];
     DVec3::new(
@@ -206,20 +208,8 @@ fn relative_pose(
             pixels.len()
         )));
     }
-    let at = |m: &Mat, r: usize, c: usize| m.at_2d::<f64>(r as i32, c as i32).copied();
-    let mut cols = [[0.0f64; 3]; 3];
-    for (c, col) in cols.iter_mut().enumerate() {
-        for (row, v) in col.iter_mut().enumerate() {
-            *v = at(&r, row, c).map_err(cv)?;
-        }
-    }
     // OpenCV's (R, t) maps a's camera frame to b's: x_b = R x_a + t.
-    let rot = DMat3::from_cols_array_2d(&cols);
-    let t = DVec3::new(
-        at(&t, 0, 0).map_err(cv)?,
-        at(&t, 1, 0).map_err(cv)?,
-        at(&t, 2, 0).map_err(cv)?,
-    );
+    let (rot, t) = rotation_translation(&r, &t).map_err(cv)?;
     let pose = DAffine3::from_mat3_translation(rot.transpose(), -(rot.transpose() * t));
     Ok((pose, inliers))
 }
@@ -251,7 +241,7 @@ fn view_points(
     poses: &[Option<DAffine3>],
     failed: &[bool],
 ) -> HashMap<usize, Vec<([f32; 2], DVec3)>> {
-    let mut seen: HashMap<(usize, [u32; 2]), ()> = HashMap::new();
+    let mut seen: HashSet<(usize, [u32; 2])> = HashSet::new();
     let mut out: HashMap<usize, Vec<([f32; 2], DVec3)>> = HashMap::new();
     for t in training_triplets(setup) {
         for k in 0..3 {
@@ -272,9 +262,7 @@ fn view_points(
                 let Some((point, angle)) = midpoint(a, b) else {
                     continue;
                 };
-                if angle < MIN_PARALLAX_DEG
-                    || seen.insert((frame, c[k].map(f32::to_bits)), ()).is_some()
-                {
+                if angle < MIN_PARALLAX_DEG || !seen.insert((frame, c[k].map(f32::to_bits))) {
                     continue;
                 }
                 out.entry(frame).or_default().push((c[k], point));

@@ -104,6 +104,27 @@ pub fn relu(x: &[f32]) -> Vec<f32> {
     x.iter().map(|v| v.max(0.0)).collect()
 }
 
+/// [`relu`] in place, in parallel chunks.
+pub fn relu_in_place(x: &mut [f32]) {
+    use rayon::prelude::*;
+    x.par_chunks_mut(1 << 14)
+        .for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
+}
+
+/// [`relu_backward`] in place on `dy`, in parallel chunks.
+pub fn relu_backward_in_place(x: &[f32], dy: &mut [f32]) {
+    use rayon::prelude::*;
+    dy.par_chunks_mut(1 << 14)
+        .zip(x.par_chunks(1 << 14))
+        .for_each(|(g, x)| {
+            for (g, x) in g.iter_mut().zip(x) {
+                if *x <= 0.0 || x.is_nan() {
+                    *g = 0.0;
+                }
+            }
+        });
+}
+
 /// Gradient of [`relu`]: `dy` where `x > 0`.
 pub fn relu_backward(x: &[f32], dy: &[f32]) -> Vec<f32> {
     x.iter()
@@ -265,6 +286,12 @@ mod tests {
             .collect();
         let c = values(5, 20);
         check("relu", &x, &relu, &relu_backward(&x, &c), &c);
+        let mut y = x.clone();
+        relu_in_place(&mut y);
+        assert_eq!(y, relu(&x));
+        let mut g = c.clone();
+        relu_backward_in_place(&x, &mut g);
+        assert_eq!(g, relu_backward(&x, &c));
         check("softplus", &x, &softplus, &softplus_backward(&x, &c), &c);
         check(
             "sigmoid",

@@ -6,7 +6,7 @@
 //! colour channels (9 channels), scaled to [-1, 1].
 
 use super::conv::{Conv2d, global_average_pool, global_average_pool_backward};
-use super::layers::{relu, relu_backward};
+use super::layers::{relu_backward_in_place, relu_in_place};
 
 /// Input channels: three RGB images.
 pub const INPUT_CHANNELS: usize = 9;
@@ -26,11 +26,11 @@ pub struct PoseNet {
     pub scale: f32,
 }
 
-/// What the backward pass needs of a forward pass: each layer's input and size.
+/// What the backward pass needs of a forward pass: each layer's input and size. A ReLU's
+/// gradient reads the next layer's input: `relu(y) > 0` exactly where `y > 0`.
 #[derive(Debug, Clone)]
 pub struct PoseNetCache {
     inputs: Vec<(Vec<f32>, usize, usize)>,
-    pre_relu: Vec<Vec<f32>>,
     head_hw: usize,
 }
 
@@ -120,26 +120,24 @@ impl PoseNet {
         }
     }
 
-    /// The 12 outputs for a `9 x h x w` input in [-1, 1], and the cache for [`PoseNet::backward`].
-    pub fn forward(&self, x: &[f32], h: usize, w: usize) -> ([f32; OUTPUTS], PoseNetCache) {
+    /// The 12 outputs for a `9 x h x w` input in [-1, 1], and the cache for [`PoseNet::backward`]
+    /// (which keeps `x`, the first layer's input).
+    pub fn forward(&self, x: Vec<f32>, h: usize, w: usize) -> ([f32; OUTPUTS], PoseNetCache) {
         let mut cache = PoseNetCache {
             inputs: Vec::new(),
-            pre_relu: Vec::new(),
             head_hw: 0,
         };
-        let (mut act, mut hh, mut ww) = (x.to_vec(), h, w);
+        let (mut act, mut hh, mut ww) = (x, h, w);
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            let y = layer.forward(&act, hh, ww);
+            let mut y = layer.forward(&act, hh, ww);
             let (oh, ow) = layer.output_size(hh, ww);
             cache.inputs.push((std::mem::take(&mut act), hh, ww));
             (hh, ww) = (oh, ow);
             if i < last {
-                act = relu(&y);
-                cache.pre_relu.push(y);
-            } else {
-                act = y;
+                relu_in_place(&mut y);
             }
+            act = y;
         }
         cache.head_hw = hh * ww;
         let pooled = global_average_pool(&act, OUTPUTS);
@@ -158,7 +156,7 @@ impl PoseNet {
         let (mut weights, mut biases) = (vec![Vec::new(); n], vec![Vec::new(); n]);
         for (i, layer) in self.layers.iter().enumerate().rev() {
             if i < n - 1 {
-                grad = relu_backward(&cache.pre_relu[i], &grad);
+                relu_backward_in_place(&cache.inputs[i + 1].0, &mut grad);
             }
             let (x, h, w) = &cache.inputs[i];
             // The first layer's input is the images: no gradient is formed for it.
@@ -185,7 +183,7 @@ mod tests {
         let x: Vec<f32> = (0..9 * 32 * 24)
             .map(|i| ((i * 31 % 17) as f32 / 8.5) - 1.0)
             .collect();
-        let (out, _) = net.forward(&x, 24, 32);
+        let (out, _) = net.forward(x, 24, 32);
         assert!(
             out.iter().all(|v| v.is_finite() && v.abs() < 0.1),
             "{out:?}"
@@ -208,10 +206,10 @@ mod tests {
             .map(|i| ((i * 37 % 23) as f32 / 11.5) - 1.0)
             .collect();
         let d_out: [f32; OUTPUTS] = std::array::from_fn(|i| (i as f32 - 5.5) * 0.3);
-        let (_, cache) = net.forward(&x, h, w);
+        let (_, cache) = net.forward(x.clone(), h, w);
         let g = net.backward(&cache, &d_out);
         let loss = |net: &PoseNet, x: &[f32]| -> f64 {
-            net.forward(x, h, w)
+            net.forward(x.to_vec(), h, w)
                 .0
                 .iter()
                 .zip(&d_out)

@@ -248,7 +248,7 @@ pub fn predict(
     frames: [usize; 3],
 ) -> ([Pose6; 2], PoseNetCache) {
     let (w, h) = (images[frames[0]].width, images[frames[0]].height);
-    let (out, cache) = net.forward(&net_input(images, frames), h, w);
+    let (out, cache) = net.forward(net_input(images, frames), h, w);
     let o: [f32; OUTPUTS] = out;
     (
         [Pose6::from_slice(&o[0..6]), Pose6::from_slice(&o[6..12])],

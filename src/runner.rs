@@ -768,6 +768,15 @@ fn start_from_sfm(
             p.matches
         );
     }
+    if let Some(b) = &s.bundle {
+        log::info!(
+            "sfm start: bundle adjustment of {} observations, RMS {:.3} -> {:.3} px in {} steps",
+            b.observations,
+            b.rms_px_before,
+            b.rms_px_after,
+            b.steps
+        );
+    }
     let mut world: Vec<glam::DAffine3> = Vec::with_capacity(s.poses.len());
     for (k, p) in s.poses.iter().enumerate() {
         if p.is_none() && !setup.is_test[k] {

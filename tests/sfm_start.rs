@@ -1,7 +1,7 @@
 //! `pose_net.start = "sfm"` (ours, not the paper's): per-frame poses start from the SIFT
 //! correspondences alone, as incremental SfM starts (an essential matrix for the reference
-//! camera and its best partner, then PnP view by view, then two rounds of resection). It is
-//! for views too far apart for the random start.
+//! camera and its best partner, then PnP view by view, two rounds of resection, and a bundle
+//! adjustment). It is for views too far apart for the random start.
 //!
 //! The scene is `sanerf::synth`'s, its views spread wider than the convergence test's: 8
 //! views at 160x120, the centres 2 units apart along x (5 times the default's), each turned by
@@ -10,8 +10,9 @@
 //! after the Sim(3) alignment), ATE 37 % of the path (measured 2026-12-23, not asserted here).
 //!
 //! What is asserted: after one step (the poses held where the start put them), the Sim(3) ATE
-//! is at most 2 % of the camera path's extent and the mean rotation error in the reference
-//! camera's frame at most 1.5 degrees (measured: 1.0 % and 0.65 degrees).
+//! is at most 0.9 % of the camera path's extent and the mean rotation error in the reference
+//! camera's frame at most 0.45 degrees (measured: 0.65 % and 0.25 degrees; without the bundle
+//! adjustment 1.0 % and 0.65, which these bounds refuse).
 #![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
 
 mod common;
@@ -74,9 +75,9 @@ fn the_sfm_start_poses_views_far_apart() {
     ]);
     let e = pose_errors(&run_dir, &scene.poses);
     assert!(
-        e.ate_ratio <= 0.02 && e.rotation_deg <= 1.5,
-        "from the sfm start: ATE {:.2} % of the path (at most 2 %), mean rotation {:.2} deg (at \
-         most 1.5)",
+        e.ate_ratio <= 0.009 && e.rotation_deg <= 0.45,
+        "from the sfm start: ATE {:.2} % of the path (at most 0.9 %), mean rotation {:.2} deg \
+         (at most 0.45)",
         100.0 * e.ate_ratio,
         e.rotation_deg
     );

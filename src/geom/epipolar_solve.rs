@@ -13,7 +13,7 @@
 //! 0.1-0.2 px with cameras 1.8-2 degrees off, where from a start within 2 degrees and a third of
 //! the baseline it reaches the truth.
 
-use glam::{DAffine3, DMat3, DVec3};
+use glam::{DAffine3, DVec3};
 use nalgebra::{DMatrix, DVector};
 
 use super::coplanarity::{huber, residual};
@@ -55,11 +55,7 @@ pub struct SolveReport {
 /// A camera's pose moved by `d` = (centre offset, rotation vector applied on the right).
 fn moved(pose: &DAffine3, d: &[f64]) -> DAffine3 {
     let w = DVec3::new(d[3], d[4], d[5]);
-    let turn = if w.length() > 0.0 {
-        DMat3::from_axis_angle(w.normalize(), w.length())
-    } else {
-        DMat3::IDENTITY
-    };
+    let turn = super::rotation_from_vector(w);
     DAffine3 {
         matrix3: pose.matrix3 * turn,
         translation: pose.translation + DVec3::new(d[0], d[1], d[2]),
@@ -217,6 +213,7 @@ mod tests {
     use super::*;
     use crate::geom::sim3::rotation_angle_deg;
     use crate::rng::SplitMix64;
+    use glam::DMat3;
 
     /// Six forward-facing cameras on a small baseline, 150 points 3-6 in front, and the
     /// projected bearings of each point in every pair, with pixel noise of `noise_px`.

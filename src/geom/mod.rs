@@ -10,6 +10,7 @@
 //!   (+x right, +y up, +z back) by [`opencv_from_opengl`], LLFF
 //!   (`[down, right, back]`) by [`opencv_from_llff`].
 
+pub mod bundle;
 pub mod code_ate;
 pub mod coplanarity;
 pub mod epipolar_solve;
@@ -76,6 +77,14 @@ impl Pinhole {
     /// The row-major 3x3 camera matrix K.
     pub fn k_row_major(&self) -> [f64; 9] {
         [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+    }
+}
+
+/// The rotation by the rotation vector `w` (axis `w / |w|`, angle `|w|` radians).
+pub fn rotation_from_vector(w: glam::DVec3) -> glam::DMat3 {
+    match w.try_normalize() {
+        Some(axis) => glam::DMat3::from_axis_angle(axis, w.length()),
+        None => glam::DMat3::IDENTITY,
     }
 }
 

@@ -30,6 +30,34 @@ pub fn midpoint(a: (DVec3, DVec3), b: (DVec3, DVec3)) -> Option<(DVec3, f64)> {
     Some(((oa + s * da + ob + u * db) / 2.0, angle))
 }
 
+/// The point nearest, in the least-squares sense, to the rays `origin + s * direction` (any
+/// number, two or more, not all parallel), with the largest angle between two of them in
+/// degrees; `None` where they are (nearly) parallel.
+pub fn closest_point(rays: &[(DVec3, DVec3)]) -> Option<(DVec3, f64)> {
+    let mut a = glam::DMat3::ZERO;
+    let mut b = DVec3::ZERO;
+    let mut dirs = Vec::with_capacity(rays.len());
+    for (o, d) in rays {
+        let d = d.try_normalize()?;
+        // The projector onto the plane normal to d.
+        let p = glam::DMat3::IDENTITY - glam::DMat3::from_cols(d * d.x, d * d.y, d * d.z);
+        a += p;
+        b += p * *o;
+        dirs.push(d);
+    }
+    let mut widest: f64 = 1.0;
+    for (i, u) in dirs.iter().enumerate() {
+        for v in &dirs[i + 1..] {
+            widest = widest.min(u.dot(*v));
+        }
+    }
+    let angle = widest.clamp(-1.0, 1.0).acos().to_degrees();
+    if angle < 1e-6 || a.determinant().abs() < 1e-12 {
+        return None;
+    }
+    Some((a.inverse() * b, angle))
+}
+
 /// The `quantile` (0 to 1) of the depths along the world camera's axis (world +z, the
 /// reference camera's viewing direction) of the points that `matches` triangulate to at the
 /// poses `world_from_camera`, counting those whose rays meet at `min_angle_deg` or more (with
@@ -78,6 +106,30 @@ mod tests {
         assert!((angle - want).abs() < 1e-9, "{angle} against {want}");
         // Behind the second camera: no point.
         assert!(midpoint((oa, p - oa), (ob, ob - p)).is_none());
+    }
+
+    #[test]
+    fn closest_point_of_rays_through_a_point_is_the_point() {
+        let p = DVec3::new(0.3, -0.2, 4.0);
+        let origins = [
+            DVec3::ZERO,
+            DVec3::new(0.5, 0.1, 0.2),
+            DVec3::new(-0.4, 0.3, 0.0),
+        ];
+        let rays: Vec<(DVec3, DVec3)> = origins.iter().map(|o| (*o, 3.0 * (p - *o))).collect();
+        let (q, angle) = closest_point(&rays).unwrap_or_else(|| panic!("the rays meet"));
+        assert!((q - p).length() < 1e-9, "{q} against {p}");
+        let want = (p - origins[1]).angle_between(p - origins[2]).to_degrees();
+        assert!((angle - want).abs() < 1e-9, "{angle} against {want}");
+        // Two rays: the midpoint's answer.
+        let skew = [
+            (DVec3::ZERO, DVec3::new(0.1, 0.0, 1.0)),
+            (DVec3::X, DVec3::new(-0.1, 0.05, 1.0)),
+        ];
+        let (m, _) = midpoint(skew[0], skew[1]).unwrap_or_else(|| panic!("they pass close"));
+        let (c, _) = closest_point(&skew).unwrap_or_else(|| panic!("they pass close"));
+        assert!((m - c).length() < 1e-9, "{m} against {c}");
+        assert!(closest_point(&[(DVec3::ZERO, DVec3::Z), (DVec3::X, DVec3::Z)]).is_none());
     }
 
     /// Points at known depths seen by three cameras: the quantiles of the triangulated depths

@@ -780,7 +780,14 @@ fn start_from_sfm(
     let mut world: Vec<glam::DAffine3> = Vec::with_capacity(s.poses.len());
     for (k, p) in s.poses.iter().enumerate() {
         if p.is_none() && !setup.is_test[k] {
-            log::warn!("sfm start: camera {k} not registered; it keeps its random start");
+            if f.loss.freeze_poses {
+                log::warn!(
+                    "sfm start: camera {k} not registered; it keeps its random start, which \
+                     loss.freeze_poses holds: its pixels train the field at a wrong pose"
+                );
+            } else {
+                log::warn!("sfm start: camera {k} not registered; it keeps its random start");
+            }
         }
         world.push(p.unwrap_or_else(|| crate::geom::affine_f64(&fp.pose(k).affine())));
     }

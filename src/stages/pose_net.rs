@@ -49,7 +49,8 @@ pub struct PoseNetConfig {
     pub spread: f32,
     /// `per_frame`: where the poses start: `random` (within `spread`, the method's start),
     /// `sfm` (from the SIFT correspondences alone, as incremental SfM starts: an essential
-    /// matrix, then PnP view by view, then resection and `rescale_near`; ours, for
+    /// matrix, then PnP view by view, then resection, a bundle adjustment and `rescale_near`;
+    /// ours, for
     /// views too far apart for the random start; the poses then stay there for
     /// `epipolar_hold` steps) or `reference` (the scene's reference poses in the reference
     /// camera's frame; a diagnostic: how far training moves the true poses measures the bias

@@ -780,14 +780,12 @@ fn start_from_sfm(
     let mut world: Vec<glam::DAffine3> = Vec::with_capacity(s.poses.len());
     for (k, p) in s.poses.iter().enumerate() {
         if p.is_none() && !setup.is_test[k] {
-            if f.loss.freeze_poses {
-                log::warn!(
-                    "sfm start: camera {k} not registered; it keeps its random start, which \
-                     loss.freeze_poses holds: its pixels train the field at a wrong pose"
-                );
+            let held = if f.loss.freeze_poses {
+                ", which loss.freeze_poses holds: its pixels train the field at a wrong pose"
             } else {
-                log::warn!("sfm start: camera {k} not registered; it keeps its random start");
-            }
+                ""
+            };
+            log::warn!("sfm start: camera {k} not registered; it keeps its random start{held}");
         }
         world.push(p.unwrap_or_else(|| crate::geom::affine_f64(&fp.pose(k).affine())));
     }

@@ -297,6 +297,9 @@ fn view_points(
     out
 }
 
+/// A track: its `(frame, pixel)`s ([`tracks`]).
+type Track = Vec<(usize, [f32; 2])>;
+
 /// The training views' keypoints joined into tracks by the verified pairs ([`VERIFIED_PAIRS`])
 /// of every triplet of three training views: each track's `(frame, pixel)`s, in the order first
 /// met. A track that would hold two pixels of one frame (matches that disagree) is dropped.
@@ -347,9 +350,6 @@ fn tracks(setup: &Setup) -> Vec<Track> {
     });
     out
 }
-
-/// A track: its `(frame, pixel)`s ([`tracks`]).
-type Track = Vec<(usize, [f32; 2])>;
 
 /// Bundle adjustment of the posed views (the reference camera fixed) and the points of
 /// `tracks`, each first triangulated from its posed views ([`closest_point`], at

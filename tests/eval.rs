@@ -100,14 +100,21 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
         "{table}"
     );
     let bad = dir.join("bad.tum");
-    std::fs::write(&bad, "0 1 2 3\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_sanerf-eval"))
-        .args([r, "--reference", bad.to_str().unwrap()])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{err}");
+    let refused = |text: &str| {
+        std::fs::write(&bad, text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_sanerf-eval"))
+            .args([r, "--reference", bad.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        err
+    };
+    let err = refused("0 1 2 3\n");
     assert!(err.contains("bad.tum") && err.contains("line 1"), "{err}");
+    // A timestamp that is no camera index is refused, not matched by file order.
+    let err = refused("0.5 0 0 0 0 0 0 1\n");
+    assert!(err.contains("timestamp 0.5 is not a camera index"), "{err}");
 }
 
 /// `sanerf-render` writes the test views and the camera path as PNG files and logs them to

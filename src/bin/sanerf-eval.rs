@@ -168,18 +168,37 @@ fn reference_poses(
                 let poses = parse_tum(&text).map_err(|(line, why)| {
                     anyhow::anyhow!("{label}: line {line}: {why} (read as a TUM trajectory)")
                 })?;
-                if poses.len() != run.names.len() {
-                    bail!(
-                        "{label}: {} poses, the run has {} cameras (a TUM reference is matched by camera index)",
-                        poses.len(),
-                        run.names.len()
-                    );
-                }
-                ReferencePoses::new(poses.into_iter().map(Some).collect(), [])
+                ReferencePoses::new(tum_by_index(&poses, run.names.len(), &label)?, [])
             }
         }
     };
     Ok((refs, label))
+}
+
+/// A TUM reference's poses per camera: each line's timestamp is its camera's index (as
+/// `sanerf-export --format tum` writes it); a camera with no line has no reference pose.
+fn tum_by_index(
+    poses: &[(f64, DAffine3)],
+    cameras: usize,
+    label: &str,
+) -> anyhow::Result<Vec<Option<DAffine3>>> {
+    let mut out = vec![None; cameras];
+    for (line, (time, pose)) in poses.iter().enumerate() {
+        let k = *time as usize;
+        if time.fract() != 0.0 || *time < 0.0 || k >= cameras {
+            bail!(
+                "{label}: pose {}: timestamp {time} is not a camera index of the run (0..{cameras}); \
+                 a TUM reference is matched by its timestamp as the camera index",
+                line + 1
+            );
+        }
+        if out[k].replace(*pose).is_some() {
+            bail!(
+                "{label}: camera {k} has two poses (a TUM reference's timestamp is the camera index)"
+            );
+        }
+    }
+    Ok(out)
 }
 
 /// Pose errors of `poses` against `refs` (row fields and per-camera errors); `anchor` is the

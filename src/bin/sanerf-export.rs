@@ -74,21 +74,20 @@ fn export(args: &Args) -> anyhow::Result<PathBuf> {
     );
     let cams = &run.setup.setup.cameras;
     let mut views: Vec<View> = Vec::new();
-    let mut indices = Vec::new();
     for (k, p) in poses.iter().enumerate() {
         let Some(p) = p else {
             eprintln!(
-                "warning: camera {k} ({}) has no pose (not covered); skipped",
+                "warning: camera {k} ({}) has no pose (no triplet covers it, or PnP could not register the test view); skipped",
                 run.names[k]
             );
             continue;
         };
         views.push(View {
+            index: k,
             name: run.names[k].clone(),
             camera: cams[k].clone(),
             world_from_camera: sanerf::geom::affine_f64(p),
         });
-        indices.push(k);
     }
     let mut alignment = serde_json::json!({
         "frame": "the reference camera's frame (camera of image {reference}), the run's world",
@@ -102,13 +101,12 @@ fn export(args: &Args) -> anyhow::Result<PathBuf> {
             .world
             .get_resource::<ReferencePoses>()
             .context("--aligned: the scene has no reference poses")?;
-        let pairs: Vec<(DVec3, DVec3)> = indices
+        let pairs: Vec<(DVec3, DVec3)> = views
             .iter()
-            .zip(&views)
-            .filter_map(|(k, v)| {
+            .filter_map(|v| {
                 Some((
                     v.world_from_camera.translation,
-                    refs.poses.get(*k).copied().flatten()?.translation,
+                    refs.poses.get(v.index).copied().flatten()?.translation,
                 ))
             })
             .collect();

@@ -12,6 +12,8 @@ use crate::geom::{Pinhole, rows_from_affine};
 /// One exported view: its image file name (relative to the image folder), intrinsics and pose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct View {
+    /// The camera's index in the run (a TUM trajectory's timestamp).
+    pub index: usize,
     /// Image file name.
     pub name: String,
     /// Intrinsics, pixels of that image.
@@ -131,27 +133,27 @@ pub fn transforms_json(views: &[View], image_dir: &str) -> serde_json::Value {
 }
 
 /// A TUM trajectory: `timestamp tx ty tz qx qy qz qw` per view (camera centre and
-/// `world_from_camera` rotation), with the view index as the timestamp.
+/// `world_from_camera` rotation), with the camera's index ([`View::index`]) as the timestamp,
+/// so that a view left out (a camera with no pose) shifts no other.
 pub fn tum(views: &[View]) -> String {
     views
         .iter()
-        .enumerate()
-        .map(|(i, v)| {
+        .map(|v| {
             let t = v.world_from_camera.translation;
             let q = DQuat::from_mat3(&v.world_from_camera.matrix3).normalize();
             format!(
-                "{i} {} {} {} {} {} {} {}\n",
-                t.x, t.y, t.z, q.x, q.y, q.z, q.w
+                "{} {} {} {} {} {} {} {}\n",
+                v.index, t.x, t.y, t.z, q.x, q.y, q.z, q.w
             )
         })
         .collect()
 }
 
-/// Reads a TUM trajectory back: `world_from_camera` per line, in file order.
+/// Reads a TUM trajectory back: `(timestamp, world_from_camera)` per line, in file order.
 ///
 /// # Errors
 /// `(line, problem)` for the first malformed line.
-pub fn parse_tum(text: &str) -> Result<Vec<DAffine3>, (usize, String)> {
+pub fn parse_tum(text: &str) -> Result<Vec<(f64, DAffine3)>, (usize, String)> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'))
@@ -161,16 +163,16 @@ pub fn parse_tum(text: &str) -> Result<Vec<DAffine3>, (usize, String)> {
                 .map(str::parse)
                 .collect::<Result<_, _>>()
                 .map_err(|e| (n + 1, format!("{e}")))?;
-            let [_, tx, ty, tz, qx, qy, qz, qw] = v[..] else {
+            let [time, tx, ty, tz, qx, qy, qz, qw] = v[..] else {
                 return Err((n + 1, format!("expected 8 numbers, found {}", v.len())));
             };
             let q = DQuat::from_xyzw(qx, qy, qz, qw);
             if q.length().is_nan() || q.length() <= 0.5 {
                 return Err((n + 1, "the quaternion is not a rotation".into()));
             }
-            Ok(DAffine3::from_rotation_translation(
-                q.normalize(),
-                glam::DVec3::new(tx, ty, tz),
+            Ok((
+                time,
+                DAffine3::from_rotation_translation(q.normalize(), glam::DVec3::new(tx, ty, tz)),
             ))
         })
         .collect()

@@ -232,6 +232,7 @@ fn train_step(
             alpha: 1.0,
             beta,
             proposal: m.proposal.then_some(1.0),
+            l3d_cauchy: None,
         },
     );
     let g = render_backward(fields, &rays, &renders, &grads);

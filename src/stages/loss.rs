@@ -45,6 +45,10 @@ pub struct LossConfig {
     /// Weight of the interlevel loss that trains a proposal field (`render.proposal`;
     /// nerfacto: 1).
     pub interlevel: f32,
+    /// `L_3D`'s Cauchy scale in the rays' space (NDC, or the metric frame), ours: each
+    /// correspondence gives `c² ln(1 + s / c²)` of its squared distances `s`, so that a wrong
+    /// match's pull fades (0: the paper's squared distances).
+    pub l3d_cauchy: f32,
     /// Cut the gradient into the poses (an ablation: poses then never move; nor does the
     /// epipolar polish move them).
     pub freeze_poses: bool,
@@ -61,6 +65,7 @@ impl Default for LossConfig {
             beta2: 0.999,
             eps: 1e-8,
             interlevel: 1.0,
+            l3d_cauchy: 0.0,
             freeze_poses: false,
         }
     }
@@ -93,6 +98,7 @@ impl LossConfig {
         check("loss.alpha", self.alpha, Bound::NonNegative)?;
         check("loss.beta", self.beta, Bound::NonNegative)?;
         check("loss.interlevel", self.interlevel, Bound::NonNegative)?;
+        check("loss.l3d_cauchy", self.l3d_cauchy, Bound::NonNegative)?;
         check("loss.beta2", self.beta2, Bound::BelowOne)?;
         check("loss.eps", self.eps, Bound::Positive)?;
         check("loss.decay_rate", self.decay_rate, Bound::Fraction)
@@ -149,6 +155,7 @@ fn loss_system(
         alpha: cfg.alpha,
         beta: cfg.beta,
         proposal: render_cfg.proposal.then_some(cfg.interlevel),
+        l3d_cauchy: (cfg.l3d_cauchy > 0.0).then_some(cfg.l3d_cauchy),
     };
     let (terms, grads) = sanerf_loss(&renders.0, &b.target, &b.keypoints, w);
     let diverged = |what: &str| PipelineError::Diverged {

@@ -3,7 +3,11 @@
 //! - `L_pr`: mean squared colour error over every ray of the batch, pixels and keypoints
 //!   (nerf-pytorch's `img2mse`, a mean over rays and channels).
 //! - `L_3D`: for each correspondence whose three expected points exist, the squared
-//!   distances of the three pairs, summed; the mean over those correspondences.
+//!   distances of the three pairs, summed (`s`); the mean over those correspondences. With a
+//!   Cauchy scale `c` ([`LossWeights::l3d_cauchy`]; ours, not the paper's) each correspondence
+//!   gives `c² ln(1 + s / c²)` instead: `s` where `s` is small against `c²`, and a gradient that
+//!   falls as `1 / (1 + s / c²)`, so that a wrong match cannot pull the field's depth (or the
+//!   poses) far.
 //!
 //! With a proposal field rendering the coarse pass, that pass enters neither term: it takes
 //! the interlevel loss ([`crate::render::proposal`]), a mean over rays, with its own weight.
@@ -22,6 +26,9 @@ pub struct LossWeights {
     pub beta: f32,
     /// With a proposal field rendering the coarse pass: the interlevel loss's weight.
     pub proposal: Option<f32>,
+    /// `L_3D`'s Cauchy scale, in the rays' space (the module's documentation); `None`: the
+    /// paper's squared distances.
+    pub l3d_cauchy: Option<f32>,
 }
 
 /// The loss's terms for a batch.
@@ -102,11 +109,24 @@ pub fn sanerf_loss(
         let m = valid.len() as f32;
         let mut l3d = 0.0;
         for (k, p) in &valid {
-            for (a, b) in [(0, 1), (1, 2), (0, 2)] {
-                let d = p[a] - p[b];
-                l3d += d.length_squared();
-                grad_of(&mut grads[k[a]], is_fine).point += w.beta * 2.0 * d / m;
-                grad_of(&mut grads[k[b]], is_fine).point -= w.beta * 2.0 * d / m;
+            const PAIRS: [(usize, usize); 3] = [(0, 1), (1, 2), (0, 2)];
+            let sq: f32 = PAIRS
+                .iter()
+                .map(|&(a, b)| (p[a] - p[b]).length_squared())
+                .sum();
+            // The correspondence's term and its derivative with respect to `sq`.
+            let (value, slope) = match w.l3d_cauchy {
+                Some(c) => {
+                    let c2 = c * c;
+                    (c2 * (sq / c2).ln_1p(), 1.0 / (1.0 + sq / c2))
+                }
+                None => (sq, 1.0),
+            };
+            l3d += value;
+            for (a, b) in PAIRS {
+                let g = w.beta * slope * 2.0 * (p[a] - p[b]) / m;
+                grad_of(&mut grads[k[a]], is_fine).point += g;
+                grad_of(&mut grads[k[b]], is_fine).point -= g;
             }
         }
         terms.l3d += l3d / m;
@@ -170,6 +190,7 @@ mod tests {
                 alpha: 1.0,
                 beta: 0.5,
                 proposal: None,
+                l3d_cauchy: None,
             },
         );
         // L_pr = (3 * 0.25 + 3 * 1 + 0) / 9.
@@ -184,5 +205,52 @@ mod tests {
             grads[0]
         );
         assert!((grads[1].coarse.out.rgb - Vec3::splat(2.0 / 9.0)).length() < 1e-6);
+    }
+
+    /// The Cauchy `L_3D`: its value at small distances is the squared one's, and its gradient
+    /// with respect to each expected point matches central differences.
+    #[test]
+    fn cauchy_l3d_matches_its_definition_and_central_differences() {
+        let mut renders = vec![
+            ray(Vec3::splat(0.5), 1.0),
+            ray(Vec3::ONE, 1.3),
+            ray(Vec3::ZERO, 2.0),
+        ];
+        let target = vec![Vec3::splat(0.2); 3];
+        let w = |c: f32| LossWeights {
+            alpha: 1.0,
+            beta: 0.7,
+            proposal: None,
+            l3d_cauchy: Some(c),
+        };
+        // sq = 0.09 + 0.49 + 1 = 1.58; with c = 100 the term is sq to 1e-4.
+        let (far, _) = sanerf_loss(&renders, &target, &[[0, 1, 2]], w(100.0));
+        assert!((far.l3d - 1.58).abs() < 1e-3, "{far:?}");
+        let c = 0.4;
+        let (terms, grads) = sanerf_loss(&renders, &target, &[[0, 1, 2]], w(c));
+        let want = c * c * (1.58f32 / (c * c)).ln_1p();
+        assert!(
+            (terms.l3d - want).abs() < 1e-4,
+            "{} against {want}",
+            terms.l3d
+        );
+        let h = 1e-3;
+        for i in 0..3 {
+            for axis in 0..3 {
+                let mut at = |sign: f32| {
+                    let p = renders[i].coarse.point.as_mut().unwrap();
+                    p[axis] += sign * h;
+                    let total = sanerf_loss(&renders, &target, &[[0, 1, 2]], w(c)).0.total;
+                    renders[i].coarse.point.as_mut().unwrap()[axis] -= sign * h;
+                    total
+                };
+                let fd = (at(1.0) - at(-1.0)) / (2.0 * h);
+                let got = grads[i].coarse.point[axis];
+                assert!(
+                    (fd - got).abs() <= 2e-3 * (1.0 + fd.abs()),
+                    "point {i} axis {axis}: analytic {got}, central difference {fd}"
+                );
+            }
+        }
     }
 }

@@ -113,6 +113,7 @@ mod tests {
                 alpha: 1.0,
                 beta: 1.0,
                 proposal: None,
+                l3d_cauchy: None,
             };
             let (terms, grads) = sanerf_loss(&renders, &batch.target, &batch.keypoints, w);
             (terms.total, batch, renders, grads)

@@ -113,8 +113,17 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
     let err = refused("0 1 2 3\n");
     assert!(err.contains("bad.tum") && err.contains("line 1"), "{err}");
     // A timestamp that is no camera index is refused, not matched by file order.
-    let err = refused("0.5 0 0 0 0 0 0 1\n");
-    assert!(err.contains("timestamp 0.5 is not a camera index"), "{err}");
+    // Each names its file line, counting the comment.
+    let err = refused("# t x y z qx qy qz qw\n0.5 0 0 0 0 0 0 1\n");
+    assert!(
+        err.contains("line 2: timestamp 0.5 is not a camera index"),
+        "{err}"
+    );
+    let err = refused("1 0 0 0 0 0 0 1\n\n1 0 0 0 0 0 0 1\n");
+    assert!(
+        err.contains("line 3: camera 1 has a pose already, on line 1"),
+        "{err}"
+    );
 }
 
 /// `sanerf-render` writes the test views and the camera path as PNG files and logs them to

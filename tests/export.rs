@@ -92,15 +92,15 @@ fn every_export_reads_back_the_same_poses() {
         }
     }
     let back = parse_tum(&tum(&views)).unwrap();
-    for (i, (time, pose)) in back.iter().enumerate() {
-        assert_eq!(*time, i as f64);
-        assert!(pose.abs_diff_eq(truth.poses[i], 1e-6), "tum: cam {i}");
+    for (i, p) in back.iter().enumerate() {
+        assert_eq!((p.line, p.time), (i + 1, i as f64));
+        assert!(p.pose.abs_diff_eq(truth.poses[i], 1e-6), "tum: cam {i}");
     }
     // A view left out shifts no other's timestamp.
     let some: Vec<View> = views.iter().filter(|v| v.index != 2).cloned().collect();
     let back = parse_tum(&tum(&some)).unwrap();
-    let times: Vec<f64> = back.iter().map(|(t, _)| *t).collect();
+    let times: Vec<f64> = back.iter().map(|p| p.time).collect();
     assert_eq!(times, [0.0, 1.0, 3.0, 4.0, 5.0, 6.0]);
-    assert!(back[2].1.abs_diff_eq(truth.poses[3], 1e-6));
+    assert!(back[2].pose.abs_diff_eq(truth.poses[3], 1e-6));
     assert!(parse_tum("0 1 2 3\n").is_err());
 }

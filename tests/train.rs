@@ -555,7 +555,7 @@ fn export_writes_the_runs_current_poses() {
         .flatten()
         .collect();
     assert_eq!(got.len(), want.len());
-    for ((_, g), w) in got.iter().zip(&want) {
+    for (g, w) in got.iter().map(|p| p.pose).zip(&want) {
         let w = glam::DAffine3::from_cols_array(&w.to_cols_array().map(f64::from));
         assert!(
             g.translation.abs_diff_eq(w.translation, 1e-6),

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use anyhow::{Context as _, bail};
 use clap::Parser;
 use glam::{Affine3A, DAffine3, DVec3};
-use sanerf::formats::export::parse_tum;
+use sanerf::formats::export::{TumPose, parse_tum};
 use sanerf::formats::{SceneFormat, read_scene};
 use sanerf::geom::affine_f64;
 use sanerf::geom::code_ate::ate_sanerf_code;
@@ -40,7 +40,8 @@ struct Args {
     run: PathBuf,
     /// Reference poses: a scene folder (poses.json, transforms.json, poses_bounds.npy or a
     /// COLMAP model, matched to the run's images by file name), one of those files, or a
-    /// TUM trajectory (matched by camera index). Default: the scene's own reference poses.
+    /// TUM trajectory (each line's timestamp is its camera's index, as `sanerf-export --format
+    /// tum` writes it). Default: the scene's own reference poses.
     #[arg(long)]
     reference: Option<PathBuf>,
     /// Test-time refinement: Adam iterations per test view (0: none).
@@ -178,25 +179,29 @@ fn reference_poses(
 /// A TUM reference's poses per camera: each line's timestamp is its camera's index (as
 /// `sanerf-export --format tum` writes it); a camera with no line has no reference pose.
 fn tum_by_index(
-    poses: &[(f64, DAffine3)],
+    poses: &[TumPose],
     cameras: usize,
     label: &str,
 ) -> anyhow::Result<Vec<Option<DAffine3>>> {
     let mut out = vec![None; cameras];
-    for (line, (time, pose)) in poses.iter().enumerate() {
-        let k = *time as usize;
-        if time.fract() != 0.0 || *time < 0.0 || k >= cameras {
+    let mut seen = vec![0; cameras];
+    for p in poses {
+        let (line, time) = (p.line, p.time);
+        let k = time as usize;
+        if time.fract() != 0.0 || time < 0.0 || k >= cameras {
             bail!(
-                "{label}: pose {}: timestamp {time} is not a camera index of the run (0..{cameras}); \
-                 a TUM reference is matched by its timestamp as the camera index",
-                line + 1
+                "{label}: line {line}: timestamp {time} is not a camera index of the run \
+                 (0..{cameras}); a TUM reference is matched by its timestamp as the camera index"
             );
         }
-        if out[k].replace(*pose).is_some() {
+        if out[k].replace(p.pose).is_some() {
             bail!(
-                "{label}: camera {k} has two poses (a TUM reference's timestamp is the camera index)"
+                "{label}: line {line}: camera {k} has a pose already, on line {} (a TUM \
+                 reference's timestamp is the camera index)",
+                seen[k]
             );
         }
+        seen[k] = line;
     }
     Ok(out)
 }

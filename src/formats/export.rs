@@ -149,11 +149,22 @@ pub fn tum(views: &[View]) -> String {
         .collect()
 }
 
-/// Reads a TUM trajectory back: `(timestamp, world_from_camera)` per line, in file order.
+/// One pose of a TUM trajectory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TumPose {
+    /// Its line in the file, from 1.
+    pub line: usize,
+    /// Its timestamp (`sanerf-export` writes the camera's index).
+    pub time: f64,
+    /// Its world_from_camera.
+    pub pose: DAffine3,
+}
+
+/// Reads a TUM trajectory back, a pose a line, in file order.
 ///
 /// # Errors
 /// `(line, problem)` for the first malformed line.
-pub fn parse_tum(text: &str) -> Result<Vec<(f64, DAffine3)>, (usize, String)> {
+pub fn parse_tum(text: &str) -> Result<Vec<TumPose>, (usize, String)> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'))
@@ -170,10 +181,14 @@ pub fn parse_tum(text: &str) -> Result<Vec<(f64, DAffine3)>, (usize, String)> {
             if q.length().is_nan() || q.length() <= 0.5 {
                 return Err((n + 1, "the quaternion is not a rotation".into()));
             }
-            Ok((
+            Ok(TumPose {
+                line: n + 1,
                 time,
-                DAffine3::from_rotation_translation(q.normalize(), glam::DVec3::new(tx, ty, tz)),
-            ))
+                pose: DAffine3::from_rotation_translation(
+                    q.normalize(),
+                    glam::DVec3::new(tx, ty, tz),
+                ),
+            })
         })
         .collect()
 }

@@ -184,7 +184,6 @@ fn tum_by_index(
     label: &str,
 ) -> anyhow::Result<Vec<Option<DAffine3>>> {
     let mut out = vec![None; cameras];
-    let mut seen = vec![0; cameras];
     for p in poses {
         let (line, time) = (p.line, p.time);
         let k = time as usize;
@@ -195,13 +194,12 @@ fn tum_by_index(
             );
         }
         if out[k].replace(p.pose).is_some() {
+            let first = poses.iter().find(|q| q.time == time).map_or(0, |q| q.line);
             bail!(
-                "{label}: line {line}: camera {k} has a pose already, on line {} (a TUM \
-                 reference's timestamp is the camera index)",
-                seen[k]
+                "{label}: line {line}: camera {k} has a pose already, on line {first} (a TUM \
+                 reference's timestamp is the camera index)"
             );
         }
-        seen[k] = line;
     }
     Ok(out)
 }

@@ -161,6 +161,33 @@ fn with_a_proposal_field_resumed_training_equals_an_uninterrupted_run() {
     );
 }
 
+/// The same with the pose net's gradients averaged over blocks of two steps
+/// (`pose_net.accumulate`): the split at step 3 falls inside the block of steps 2 and 3, so
+/// its checkpoint keeps step 2's gradients for the resumed run to add step 3's to.
+#[test]
+fn with_accumulated_pose_gradients_resumed_training_equals_an_uninterrupted_run() {
+    let whole = resume_equal(
+        "train_resume_accumulate",
+        &["--set", "pose_net.accumulate=2"],
+    );
+    assert_eq!(
+        state(&whole, 3).pose_grad_sum.1,
+        1,
+        "step 2's gradients, kept"
+    );
+    assert_eq!(
+        state(&whole, 6).pose_grad_sum.1,
+        0,
+        "steps 4 and 5 closed their block"
+    );
+    let each = temp_dir("train_accumulate_each");
+    ok(run_threads(1, &each, &[]));
+    assert!(
+        state(&each, 6).pose_net != state(&whole, 6).pose_net,
+        "averaging over blocks of two left the pose net as one step a step leaves it"
+    );
+}
+
 /// Runs the smoke pipeline whole, split at step 3 and resumed, and on two threads, with
 /// `extra` arguments; the three end equal. The whole run's folder.
 fn resume_equal(name: &str, extra: &[&str]) -> PathBuf {

@@ -22,7 +22,7 @@ use crate::nn::field::FieldKind;
 use crate::render::batch::render_backward;
 use crate::train::loss::{LossTerms, LossWeights, sanerf_loss};
 use crate::train::state::pose_net_params;
-use crate::train::step::pose_output_grad;
+use crate::train::step::{accumulate, pose_output_grad};
 
 /// Config of `[loss]`.
 #[derive(Resource, Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -219,12 +219,17 @@ fn loss_system(
         // Held after an epipolar polish (or, without per-frame poses, nothing to move).
         (PoseSource::PerFrame, _) => {}
         (PoseSource::Net(_), _) if !held => {
-            for ((p, a), gr) in pose_net_params(&mut state.pose_net)
-                .into_iter()
-                .zip(&mut state.pose_adam)
-                .zip(&pose_grads)
-            {
-                a.step(p, gr);
+            // Blocks end where the step count does, not at the run's last step, so that a
+            // run continued to more steps equals one that ran them uninterrupted.
+            let closes = (step.0 + 1).is_multiple_of(pose_cfg.accumulate);
+            if let Some(mean) = accumulate(&mut state.pose_grad_sum, pose_grads, closes) {
+                for ((p, a), gr) in pose_net_params(&mut state.pose_net)
+                    .into_iter()
+                    .zip(&mut state.pose_adam)
+                    .zip(&mean)
+                {
+                    a.step(p, gr);
+                }
             }
         }
         // Held after an epipolar polish and the pose net's fit to it.

@@ -91,6 +91,17 @@ const CHECKPOINT_MEDIA: &str = "application/x-bincode";
 pub const STATE_TENSOR: &str = "train_state";
 /// Name of the config-hash attachment of a checkpoint.
 pub const HASH_TENSOR: &str = "config_hash";
+/// Name of the attachment of a checkpoint that holds `TrainState::pose_grad_sum` where it is
+/// not empty (`pose_net.accumulate`).
+pub const GRAD_SUM_TENSOR: &str = "pose_grad_sum";
+
+fn encode<T: serde::Serialize>(value: &T) -> Result<Vec<u8>, PipelineError> {
+    bincode::serde::encode_to_vec(value, bincode::config::standard()).map_err(|e| {
+        PipelineError::Train {
+            why: format!("encoding the checkpoint: {e}"),
+        }
+    })
+}
 
 /// Writes `state` as checkpoint `ckpt/step_NNNNNN.mcap` of `run_dir`; returns its name.
 ///
@@ -102,17 +113,12 @@ pub fn save_checkpoint(
     hash: &str,
 ) -> Result<String, PipelineError> {
     let name = checkpoint_name(state.step);
-    let data = bincode::serde::encode_to_vec(state, bincode::config::standard()).map_err(|e| {
-        PipelineError::Train {
-            why: format!("encoding the checkpoint: {e}"),
-        }
-    })?;
-    let tensors = [
+    let mut tensors = vec![
         Tensor {
             name: STATE_TENSOR.into(),
             media_type: CHECKPOINT_MEDIA.into(),
             shape: Vec::new(),
-            data,
+            data: encode(state)?,
         },
         Tensor {
             name: HASH_TENSOR.into(),
@@ -121,6 +127,14 @@ pub fn save_checkpoint(
             data: hash.as_bytes().to_vec(),
         },
     ];
+    if state.pose_grad_sum.1 > 0 {
+        tensors.push(Tensor {
+            name: GRAD_SUM_TENSOR.into(),
+            media_type: CHECKPOINT_MEDIA.into(),
+            shape: Vec::new(),
+            data: encode(&state.pose_grad_sum)?,
+        });
+    }
     let meta = BTreeMap::from([
         ("step".to_owned(), state.step.to_string()),
         ("config_hash".to_owned(), hash.to_owned()),
@@ -141,9 +155,16 @@ pub fn load_checkpoint(path: &std::path::Path) -> Result<(TrainState, String), S
     let hash = get(HASH_TENSOR)
         .map(|t| String::from_utf8_lossy(&t.data).into_owned())
         .unwrap_or_default();
-    let (s, _): (TrainState, usize) =
-        bincode::serde::decode_from_slice(&state.data, bincode::config::standard())
-            .map_err(|e| format!("{}: not a training state: {e}", path.display()))?;
+    fn decode<T: serde::de::DeserializeOwned>(t: &Tensor) -> Result<T, String> {
+        bincode::serde::decode_from_slice(&t.data, bincode::config::standard())
+            .map(|(v, _)| v)
+            .map_err(|e| e.to_string())
+    }
+    let bad = |e: String| format!("{}: not a training state: {e}", path.display());
+    let mut s: TrainState = decode(state).map_err(bad)?;
+    if let Some(sum) = get(GRAD_SUM_TENSOR) {
+        s.pose_grad_sum = decode(sum).map_err(bad)?;
+    }
     Ok((s, hash))
 }
 

@@ -89,6 +89,11 @@ pub struct PoseNetConfig {
     /// 1.33). Nothing else fixes the scale, and training lets it grow until the nearest
     /// surfaces cross the near plane, in front of which no ray samples them.
     pub rescale_near: f64,
+    /// `cnn`: the pose net takes one Adam step every this many steps, with the mean of their
+    /// gradients (blocks of steps counted from step 0; ours, not the paper's). Every step's
+    /// triplet moves the shared weights, and so the poses of every other frame; the mean over
+    /// a block moves them by what the block's triplets agree on.
+    pub accumulate: u64,
 }
 
 impl Default for PoseNetConfig {
@@ -111,6 +116,7 @@ impl Default for PoseNetConfig {
             epipolar_huber_px: 2.0,
             epipolar_fit_passes: 30,
             rescale_near: 0.0,
+            accumulate: 1,
         }
     }
 }
@@ -188,6 +194,18 @@ impl PoseNetConfig {
             self.rescale_near,
             Bound::NonNegative,
         )?;
+        if self.accumulate == 0 {
+            return Err((
+                "pose_net.accumulate".into(),
+                "must be 1 (a step each step) or more".into(),
+            ));
+        }
+        if self.accumulate > 1 && self.kind != PoseModel::Cnn {
+            return Err((
+                "pose_net.accumulate".into(),
+                "needs pose_net.kind = \"cnn\" (per-frame poses step every step)".into(),
+            ));
+        }
         if self.start != PoseStart::Random && self.kind != PoseModel::PerFrame {
             return Err((
                 "pose_net.start".into(),
@@ -347,6 +365,8 @@ fn epipolar_polish_system(
         for a in &mut state.pose_adam {
             a.m.fill(0.0);
         }
+        // Gradients taken at the poses before the polish point nowhere now.
+        state.pose_grad_sum = (Vec::new(), 0);
         log::info!(
             "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps; pose net \
              fitted in {} passes, output RMS {:.5} -> {:.5}{}",

@@ -93,6 +93,11 @@ pub struct TrainState {
     /// the pose net.
     #[serde(default)]
     pub frame_poses: Option<FramePoses>,
+    /// With `pose_net.accumulate` > 1: the pose net's gradients summed over the steps of the
+    /// current block so far, and how many steps they hold (empty between blocks). Checkpoints
+    /// keep it as an attachment of its own, so that they read as before where it is empty.
+    #[serde(skip)]
+    pub pose_grad_sum: (Vec<Vec<f32>>, u32),
 }
 
 /// Free pose parameters per frame (t, Euler) in the reference camera's frame, as BARF
@@ -211,6 +216,7 @@ impl TrainState {
             fine_adam: fa,
             poses: vec![None; frames],
             frame_poses: None,
+            pose_grad_sum: (Vec::new(), 0),
         }
     }
 

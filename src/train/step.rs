@@ -39,9 +39,50 @@ pub fn pose_output_grad(
     out
 }
 
+/// Adds one step's `grads` (one tensor per parameter group) to the block's running `sum`
+/// (tensors and their step count); where `closes`, returns the block's mean and empties the
+/// sum. A block of one step returns `grads` as they are.
+pub fn accumulate(
+    sum: &mut (Vec<Vec<f32>>, u32),
+    grads: Vec<Vec<f32>>,
+    closes: bool,
+) -> Option<Vec<Vec<f32>>> {
+    if sum.0.is_empty() {
+        sum.0 = grads;
+    } else {
+        for (a, g) in sum.0.iter_mut().zip(&grads) {
+            a.iter_mut().zip(g).for_each(|(a, g)| *a += g);
+        }
+    }
+    sum.1 += 1;
+    if !closes {
+        return None;
+    }
+    let (mut mean, n) = std::mem::take(sum);
+    if n > 1 {
+        let inv = 1.0 / n as f32;
+        mean.iter_mut().flatten().for_each(|v| *v *= inv);
+    }
+    Some(mean)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn accumulate_returns_each_blocks_mean_and_a_single_step_as_it_is() {
+        let mut sum = (Vec::new(), 0);
+        let g = |v: f32| vec![vec![v, 2.0 * v], vec![-v]];
+        assert_eq!(accumulate(&mut sum, g(0.1), true), Some(g(0.1)));
+        assert_eq!(sum, (Vec::new(), 0));
+        assert_eq!(accumulate(&mut sum, g(1.0), false), None);
+        assert_eq!(accumulate(&mut sum, g(2.0), false), None);
+        assert_eq!(sum.1, 2);
+        let mean = accumulate(&mut sum, g(6.0), true).expect("the block closes");
+        assert_eq!(mean, g(3.0));
+        assert_eq!(sum, (Vec::new(), 0), "emptied for the next block");
+    }
     use crate::geom::Pinhole;
     use crate::geom::pose::compose;
     use crate::nn::field::Field;

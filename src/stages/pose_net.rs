@@ -502,6 +502,22 @@ mod tests {
         }
     }
 
+    /// Blocks of gradients need at least one step each, and the pose net to average over.
+    #[test]
+    fn accumulate_is_validated() {
+        let block = |accumulate, kind| PoseNetConfig {
+            accumulate,
+            kind,
+            ..PoseNetConfig::default()
+        };
+        assert_eq!(block(32, PoseModel::Cnn).validate(), Ok(()));
+        for bad in [block(0, PoseModel::Cnn), block(2, PoseModel::PerFrame)] {
+            let err = bad.validate().unwrap_err();
+            assert_eq!(err.0, "pose_net.accumulate", "{err:?}");
+        }
+        assert_eq!(block(1, PoseModel::PerFrame).validate(), Ok(()));
+    }
+
     #[test]
     fn the_polish_schedule_stops_at_epipolar_until_and_holds_only_after_a_polish() {
         let cfg = PoseNetConfig {

@@ -221,7 +221,7 @@ fn loss_system(
         (PoseSource::Net(_), _) if !held => {
             // Blocks end where the step count does, not at the run's last step, so that a
             // run continued to more steps equals one that ran them uninterrupted.
-            let closes = (step.0 + 1).is_multiple_of(pose_cfg.accumulate);
+            let closes = (step.0 + 1).is_multiple_of(pose_cfg.block_at(step.0));
             if let Some(mean) = accumulate(&mut state.pose_grad_sum, pose_grads, closes) {
                 for ((p, a), gr) in pose_net_params(&mut state.pose_net)
                     .into_iter()

@@ -90,9 +90,11 @@ pub struct PoseNetConfig {
     /// surfaces cross the near plane, in front of which no ray samples them.
     pub rescale_near: f64,
     /// `cnn`: the pose net takes one Adam step every this many steps, with the mean of their
-    /// gradients (blocks of steps counted from step 0; ours, not the paper's). Every step's
-    /// triplet moves the shared weights, and so the poses of every other frame; the mean over
-    /// a block moves them by what the block's triplets agree on.
+    /// gradients (blocks of steps counted from step 0; ours, not the paper's), from the first
+    /// epipolar polish on (from step 0 without one). Every step's triplet moves the shared
+    /// weights, and so the poses of every other frame; the mean over a block moves them by what
+    /// the block's triplets agree on. Before the first polish the net steps every step: it has
+    /// to move far there, and averaged it did not (fern: tools/EXPERIMENTS.md).
     pub accumulate: u64,
 }
 
@@ -163,6 +165,17 @@ impl PoseNetConfig {
         self.epipolar_every > 0
             && step % self.epipolar_every < self.epipolar_hold
             && self.polishes_at(step - step % self.epipolar_every)
+    }
+
+    /// The steps whose mean gradient the pose net's Adam step at `step` takes: `accumulate`,
+    /// or 1 before the first epipolar polish.
+    pub fn block_at(&self, step: u64) -> u64 {
+        let first_polish = self.epipolar_every;
+        if self.polishes_at(first_polish) && step < first_polish {
+            1
+        } else {
+            self.accumulate
+        }
     }
 
     /// The pose net's Adam settings.
@@ -516,6 +529,14 @@ mod tests {
             assert_eq!(err.0, "pose_net.accumulate", "{err:?}");
         }
         assert_eq!(block(1, PoseModel::PerFrame).validate(), Ok(()));
+        // Averaging starts at the first polish, or at step 0 where none comes.
+        let polished = PoseNetConfig {
+            epipolar_every: 100,
+            ..block(8, PoseModel::Cnn)
+        };
+        let blocks: Vec<u64> = [0, 99, 100, 250].map(|s| polished.block_at(s)).to_vec();
+        assert_eq!(blocks, [1, 1, 8, 8]);
+        assert_eq!(block(8, PoseModel::Cnn).block_at(0), 8);
     }
 
     #[test]

@@ -457,6 +457,9 @@ fn train(
         ),
     };
     if state.step == 0 {
+        if let Some(why) = f.pose_net.unproven() {
+            log::warn!("{why}");
+        }
         state.pose_net.scale = f.pose_net.output_scale;
         if f.pose_net.kind == crate::stages::pose_net::PoseModel::PerFrame {
             let mut fp = crate::train::state::FramePoses::new(

@@ -20,11 +20,12 @@
 //! - each trained camera, registered afresh by PnP against the trained field (as test views are
 //!   under per-frame poses), lands within 0.5 degrees and 10 % of the path of its trained pose.
 //!
-//! The run is deterministic (seed 0: ATE 1.34 %, rotation 0.30 degrees, in 1500 steps).
-//! Seeds 1, 2 and 3 of the same schedule give 1.53 % and 0.34 degrees, 1.66 % and 0.31, 1.53 %
-//! and 0.27. The ablation of L_3D (`loss.beta = 0`) fails: 34.9 % and 3.36 degrees (4.0 % and
-//! 2.33 without the polish): the polish needs L_3D, which keeps the field's relief honest
-//! between polishes.
+//! The run is deterministic (seed 0: ATE 1.18 %, rotation 0.21 degrees, in 1500 steps, with
+//! each polish setting the world's scale, `pose_net.rescale_near`, a default since 2026-12-24;
+//! 1.34 % and 0.30 before). Seeds 1, 2 and 3 of the same schedule give 1.03 % and 0.18 degrees,
+//! 1.10 % and 0.22, 1.01 % and 0.22. The ablation of L_3D (`loss.beta = 0`) fails: 35.4 % and
+//! 3.39 degrees (4.0 % and 2.33 without the polish): the polish needs L_3D, which keeps the
+//! field's relief honest between polishes.
 //!
 //! A second test starts the poses at the truth (`pose_net.start = "reference"`) and checks that
 //! the same schedule keeps them: what it moves them by is the bias of the model and its loss,
@@ -213,8 +214,9 @@ fn the_reference_poses_stay_close_to_where_they_start() {
 /// is then fitted to them (`pose_net.epipolar_fit_passes`, ours). Polished as early as step 300,
 /// its poses (ATE 14 % of the path then; per-frame poses are at 8 % by step 200) land in a
 /// wrong epipolar minimum (0.257 px against 0.211 px, ATE 36 %), so its polish comes every 500
-/// steps (with 30 fitting passes). Seed 0: 1.97 % and 0.34 degrees, 500 steps after the last
-/// polish (1.90 % and 0.42 with `matrixmultiply` as the GEMM); seeds 1 and 2 (measured with
+/// steps (with 30 fitting passes). Seed 0: 1.32 % and 0.20 degrees, 500 steps after the last
+/// polish, since `rescale_near` became a default (1.97 % and 0.34 before; 1.90 % and 0.42 with
+/// `matrixmultiply` as the GEMM); seeds 1 and 2 (measured before the default, with
 /// `matrixmultiply`): 1.55 % and 0.21, 1.44 % and 0.29. Without the polish the same
 /// schedule leaves it at 7.9 % and 2.35 degrees.
 #[test]

@@ -83,11 +83,12 @@ pub struct PoseNetConfig {
     /// `lr` to a tenth of it over the fit: a pose-net forward and backward pass each, about
     /// 0.13 s on one core at 504x378).
     pub epipolar_fit_passes: usize,
-    /// Where set (0: never), each epipolar polish then scales the world about the reference
-    /// camera so that the nearest 1 % of the training correspondences, triangulated at the
-    /// polished poses, lie at this many times `ray_batch.near` (LLFF's loader: 1 / 0.75 =
-    /// 1.33). Nothing else fixes the scale, and training lets it grow until the nearest
-    /// surfaces cross the near plane, in front of which no ray samples them.
+    /// Where set (0: never; default 1.333, as every real-scene preset), each epipolar polish,
+    /// the sfm start and known poses then scale the world about the reference camera so that
+    /// the nearest 1 % of the training correspondences, triangulated at the polished poses,
+    /// lie at this many times `ray_batch.near` (LLFF's loader: 1 / 0.75 = 1.33). Nothing else
+    /// fixes the scale, and training lets it grow until the nearest surfaces cross the near
+    /// plane, in front of which no ray samples them.
     pub rescale_near: f64,
     /// `cnn`: the pose net takes one Adam step every this many steps, with the mean of their
     /// gradients (blocks of steps counted from step 0; ours, not the paper's), from the first
@@ -117,7 +118,7 @@ impl Default for PoseNetConfig {
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
             epipolar_fit_passes: 30,
-            rescale_near: 0.0,
+            rescale_near: 1.333,
             accumulate: 1,
         }
     }
@@ -165,6 +166,19 @@ impl PoseNetConfig {
         self.epipolar_every > 0
             && step % self.epipolar_every < self.epipolar_hold
             && self.polishes_at(step - step % self.epipolar_every)
+    }
+
+    /// Why these settings are not known to converge on real photographs, where they are not:
+    /// poses from the random start with no epipolar polish converge on the generated scene but
+    /// have not on a real one (fern at 504x378 with per-frame poses: 3.68 degrees, 5.0 % of the
+    /// path; the quickstart's scene with the CNN, 126x94 and 600 steps: 5.8 degrees, 30 %).
+    pub fn unproven(&self) -> Option<&'static str> {
+        let random = self.start == PoseStart::Random && !self.known_poses;
+        (random && self.epipolar_every == 0).then_some(
+            "poses from the random start with no epipolar polish (pose_net.epipolar_every = 0) \
+             have not converged on real photographs; pipelines/fern.toml (the polish) and \
+             pipelines/quickstart.toml (pose_net.start = \"sfm\") have",
+        )
     }
 
     /// The steps whose mean gradient the pose net's Adam step at `step` takes: `accumulate`,
@@ -512,6 +526,39 @@ mod tests {
         ] {
             let err = bad.validate().unwrap_err();
             assert_eq!(err.0, "pose_net.start", "{err:?}");
+        }
+    }
+
+    /// Only the random start with no polish is flagged: not the polish, the sfm start or
+    /// known poses.
+    #[test]
+    fn the_random_start_without_the_polish_is_flagged_as_unproven() {
+        let defaults = PoseNetConfig::default();
+        assert!(
+            defaults
+                .unproven()
+                .is_some_and(|w| w.contains("epipolar_every"))
+        );
+        let per_frame = PoseNetConfig {
+            kind: PoseModel::PerFrame,
+            ..PoseNetConfig::default()
+        };
+        assert!(per_frame.unproven().is_some());
+        for fine in [
+            PoseNetConfig {
+                epipolar_every: 500,
+                ..PoseNetConfig::default()
+            },
+            PoseNetConfig {
+                start: PoseStart::Sfm,
+                ..per_frame.clone()
+            },
+            PoseNetConfig {
+                known_poses: true,
+                ..per_frame.clone()
+            },
+        ] {
+            assert_eq!(fine.unproven(), None, "{fine:?}");
         }
     }
 

@@ -6,30 +6,10 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Command;
 
-use common::{smoke, snapshot, temp_dir};
+use common::{eval_report, smoke, snapshot, temp_dir, tool};
 use sanerf::runner::load_run;
-
-fn tool(name: &str, args: &[&str]) -> Output {
-    let exe = match name {
-        "eval" => env!("CARGO_BIN_EXE_sanerf-eval"),
-        _ => env!("CARGO_BIN_EXE_sanerf-export"),
-    };
-    let out = Command::new(exe).args(args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{name}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn report(args: &[&str]) -> serde_json::Value {
-    let mut a = args.to_vec();
-    a.push("--json");
-    serde_json::from_slice(&tool("eval", &a).stdout).unwrap()
-}
 
 #[test]
 fn eval_against_exports_and_refinement_leave_the_run_untouched() {
@@ -39,7 +19,7 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
     let r = rd.to_str().unwrap();
     // Against the scene's own reference poses: the same figures as the pose errors
     // computed from the run's poses here.
-    let own = report(&[r, "--no-render"]);
+    let own = eval_report(&[r, "--no-render"]);
     let row = &own["rows"][0];
     assert_eq!(own["matched"], 20);
     assert!(row["ate_rmse"].as_f64().unwrap() > 0.0);
@@ -65,7 +45,7 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
     )
     .unwrap();
     for reference in [tum.clone(), colmap_scene.clone()] {
-        let rep = report(&[r, "--no-render", "--reference", reference.to_str().unwrap()]);
+        let rep = eval_report(&[r, "--no-render", "--reference", reference.to_str().unwrap()]);
         let row = &rep["rows"][0];
         for (key, tol) in [
             ("ate_rmse", 1e-4),
@@ -84,7 +64,7 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
     // Refinement: two rows, and the run folder (checkpoints, field) is unchanged.
     let before = snapshot(&rd);
     let field_before = load_run(&rd).unwrap().state.coarse;
-    let rep = report(&[r, "--refine", "5", "--refine-rays", "64"]);
+    let rep = eval_report(&[r, "--refine", "5", "--refine-rays", "64"]);
     assert_eq!(rep["rows"].as_array().unwrap().len(), 2);
     assert!(rep["rows"][1]["test_psnr"].as_f64().unwrap().is_finite());
     assert!(
@@ -135,20 +115,20 @@ fn render_writes_views_and_a_path_from_the_predicted_poses() {
     let rd = dir.join("run");
     smoke(&rd, &[]);
     let out = dir.join("out");
-    let exe = env!("CARGO_BIN_EXE_sanerf-render");
-    let args = [
-        rd.to_str().unwrap(),
-        "--views",
-        "test",
-        "--path",
-        "interpolate",
-        "--frames",
-        "3",
-        "-o",
-        out.to_str().unwrap(),
-    ];
-    let o = Command::new(exe).args(args).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    tool(
+        "render",
+        &[
+            rd.to_str().unwrap(),
+            "--views",
+            "test",
+            "--path",
+            "interpolate",
+            "--frames",
+            "3",
+            "-o",
+            out.to_str().unwrap(),
+        ],
+    );
     let count = |d: &str| std::fs::read_dir(out.join(d)).unwrap().count();
     // 20 images, every 8th a test view: 0, 8, 16.
     assert_eq!(count("views"), 3);

@@ -13,9 +13,8 @@
 mod common;
 
 use std::path::Path;
-use std::process::Command;
 
-use common::{run_ok, temp_dir};
+use common::{eval_report, run_ok, temp_dir};
 
 #[test]
 fn the_quickstart_recovers_the_poses_and_renders_the_test_views() {
@@ -30,16 +29,7 @@ fn the_quickstart_recovers_the_poses_and_renders_the_test_views() {
         "--set",
         "metrics.test_views=false",
     ]);
-    let out = Command::new(env!("CARGO_BIN_EXE_sanerf-eval"))
-        .args([run_dir.to_str().unwrap(), "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "sanerf-eval: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = eval_report(&[run_dir.to_str().unwrap()]);
     let row = &report["rows"][0];
     let get = |key: &str| row[key].as_f64().unwrap();
     let ate = get("ate_rmse") / report["path_extent"].as_f64().unwrap();

@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use common::{sanerf_run, temp_dir};
+use common::{sanerf_run, temp_dir, tool};
 use sanerf::channels::messages::read_point_cloud;
 use sanerf::channels::{checkpoint_files, checkpoint_step, read_stage_file};
 use sanerf::stages::Stage;
@@ -566,14 +566,17 @@ fn export_writes_the_runs_current_poses() {
     let dir = temp_dir("train_export");
     let rd = dir.join("run");
     ok(run_threads(2, &rd, &["--set", "run.steps=3"]));
-    let exe = env!("CARGO_BIN_EXE_sanerf-export");
     let tum_path = dir.join("traj.tum");
-    ok(std::process::Command::new(exe)
-        .arg(&rd)
-        .args(["--format", "tum", "-o"])
-        .arg(&tum_path)
-        .output()
-        .unwrap());
+    tool(
+        "export",
+        &[
+            rd.to_str().unwrap(),
+            "--format",
+            "tum",
+            "-o",
+            tum_path.to_str().unwrap(),
+        ],
+    );
     let got =
         sanerf::formats::export::parse_tum(&std::fs::read_to_string(&tum_path).unwrap()).unwrap();
     let run = sanerf::runner::load_run(&rd).unwrap();
@@ -591,12 +594,17 @@ fn export_writes_the_runs_current_poses() {
         assert!(g.matrix3.abs_diff_eq(w.matrix3, 1e-6));
     }
     let colmap = dir.join("colmap");
-    ok(std::process::Command::new(exe)
-        .arg(&rd)
-        .args(["--format", "colmap", "--aligned", "-o"])
-        .arg(&colmap)
-        .output()
-        .unwrap());
+    tool(
+        "export",
+        &[
+            rd.to_str().unwrap(),
+            "--format",
+            "colmap",
+            "--aligned",
+            "-o",
+            colmap.to_str().unwrap(),
+        ],
+    );
     let align: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(colmap.join("alignment.json")).unwrap())
             .unwrap();

@@ -262,6 +262,31 @@ pub fn run_ok(args: &[&str]) -> Output {
     out
 }
 
+/// Runs the tool `sanerf-NAME` (`eval`, `export` or `render`) with `args` and fails the test, with its
+/// stderr, unless it succeeds.
+pub fn tool(name: &str, args: &[&str]) -> Output {
+    let exe = match name {
+        "eval" => env!("CARGO_BIN_EXE_sanerf-eval"),
+        "export" => env!("CARGO_BIN_EXE_sanerf-export"),
+        "render" => env!("CARGO_BIN_EXE_sanerf-render"),
+        _ => panic!("no tool sanerf-{name}"),
+    };
+    let out = Command::new(exe).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "sanerf-{name}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// `sanerf-eval ARGS --json`, parsed.
+pub fn eval_report(args: &[&str]) -> serde_json::Value {
+    let mut a = args.to_vec();
+    a.push("--json");
+    serde_json::from_slice(&tool("eval", &a).stdout).unwrap()
+}
+
 /// Writes a pipeline file for `scene` into `dir` and returns its path.
 pub fn pipeline(dir: &Path, scene: &Path, extra: &str) -> PathBuf {
     let path = dir.join("pipeline.toml");

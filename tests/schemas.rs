@@ -140,6 +140,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         "/loss/l3d",
         "/loss/lr",
         "/loss/interlevel",
+        "/loss/distortion",
         "/metrics/train_psnr",
         "/metrics/rays_per_s",
         "/metrics/test_psnr",
@@ -284,7 +285,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
             }
             STAGE_END_TOPIC => {
                 assert_eq!(field("stage"), Some(Value::String("ingest".into())));
-                assert_eq!(field("message_count"), Some(Value::U64(34)));
+                assert_eq!(field("message_count"), Some(Value::U64(35)));
             }
             "/pose_net/tf" | "/metrics/aligned_tf" => {
                 let Some(Value::List(t)) = field("transforms") else {
@@ -323,7 +324,7 @@ fn one_message_per_channel_round_trips_and_decodes_dynamically() {
         }
         checked += 1;
     }
-    assert_eq!(checked, 35);
+    assert_eq!(checked, 36);
     // The header profile and the config metadata are there too.
     let _ = StageEnd::default();
     assert!(

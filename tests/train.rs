@@ -60,6 +60,7 @@ fn smoke_training_logs_every_training_channel_and_checkpoints() {
     for topic in ["/loss/total", "/loss/pr", "/loss/l3d", "/loss/lr"] {
         assert_eq!(count(topic), 6, "{topic}");
     }
+    assert_eq!(count("/loss/distortion"), 0, "logged with no weight");
     // Evaluations at steps 0, 3 and the last (5).
     for topic in [
         "/metrics/poses",
@@ -139,6 +140,47 @@ fn smoke_training_logs_every_training_channel_and_checkpoints() {
 }
 
 use prost::Message as _;
+
+/// With `loss.distortion` weighted, every step logs a positive distortion loss, and the total
+/// counts it: the same step's total is larger than with no weight.
+#[test]
+fn a_weighted_distortion_loss_is_logged_and_counted() {
+    let dir = temp_dir("train_distortion");
+    let values = |rd: &Path, topic: &str| -> Vec<f64> {
+        let seg = rd.join("03_train.seg000.mcap");
+        read_stage_file(&seg, Stage::Loss, None)
+            .unwrap()
+            .on(topic)
+            .map(|m| {
+                sanerf::channels::proto::Scalar::decode(m.data.as_slice())
+                    .unwrap()
+                    .value
+            })
+            .collect()
+    };
+    let (with, without) = (dir.join("with"), dir.join("without"));
+    let steps = ["--set", "run.steps=3"];
+    ok(run_threads(
+        1,
+        &with,
+        &[&steps[..], &["--set", "loss.distortion=0.5"]].concat(),
+    ));
+    ok(run_threads(1, &without, &steps));
+    let d = values(&with, "/loss/distortion");
+    assert!(d.len() == 3 && d.iter().all(|v| *v > 0.0), "{d:?}");
+    let (a, b) = (
+        values(&with, "/loss/total"),
+        values(&without, "/loss/total"),
+    );
+    // Step 0's batch and field are the same in both runs; its total differs by the term.
+    assert!(
+        (a[0] - b[0] - 0.5 * d[0]).abs() < 1e-5 * a[0].abs(),
+        "total {} against {} + 0.5 * {}",
+        a[0],
+        b[0],
+        d[0]
+    );
+}
 
 #[test]
 fn resumed_training_equals_an_uninterrupted_run_and_threads_do_not_matter() {

@@ -233,6 +233,7 @@ fn train_step(
             beta,
             proposal: m.proposal.then_some(1.0),
             l3d_cauchy: None,
+            distortion: None,
         },
     );
     let g = render_backward(fields, &rays, &renders, &grads);

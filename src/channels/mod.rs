@@ -184,6 +184,10 @@ pub const ALL: &[ChannelSpec] = &[
         schema: "sanerf.Scalar",
     },
     ChannelSpec {
+        topic: "/loss/distortion",
+        schema: "sanerf.Scalar",
+    },
+    ChannelSpec {
         topic: "/metrics/train_psnr",
         schema: "sanerf.Scalar",
     },

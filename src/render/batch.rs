@@ -149,6 +149,9 @@ pub struct RayGrad {
     /// With a proposal field, the gradient with respect to the coarse pass's weights (the
     /// interlevel loss's), which is all that reaches that field; empty otherwise.
     pub proposal: Vec<f32>,
+    /// The gradient with respect to the last pass's weights (the distortion loss's), added to
+    /// what its colour and expected point give them; empty: none.
+    pub weights: Vec<f32>,
 }
 
 /// Gradients of a batch.
@@ -400,8 +403,16 @@ fn render_keeping(
 
 /// Per-sample gradients of one pass and its ray's origin/direction gradient from the point
 /// and from the intervals' length.
-fn pass_backward(ray: &Ray, p: &Pass, g: &PassGrad) -> (Vec<f32>, Vec<Vec3>, Vec3, Vec3) {
-    let (d_o, mut d_d, d_w) = expected_point_backward(ray.direction, &p.out, &p.t, g.point);
+fn pass_backward(
+    ray: &Ray,
+    p: &Pass,
+    g: &PassGrad,
+    d_weights: &[f32],
+) -> (Vec<f32>, Vec<Vec3>, Vec3, Vec3) {
+    let (d_o, mut d_d, mut d_w) = expected_point_backward(ray.direction, &p.out, &p.t, g.point);
+    for (a, b) in d_w.iter_mut().zip(d_weights) {
+        *a += b;
+    }
     let (d_sigma, d_rgb) = composite_backward(&p.out, &p.rgb, &p.t, &p.delta, g.out, Some(&d_w));
     // Opacity depends on sigma_i delta_i with delta_i proportional to |d|, so
     // dL/d|d| = sum_i sigma_i dL/dsigma_i / |d|, and d|d|/dd = d / |d|.
@@ -430,18 +441,21 @@ struct ChunkGrad {
     d_direction: Vec<Vec3>,
 }
 
-/// Per ray, a pass's samples' gradients (densities, colours); the rays' own gradients, from
-/// the expected point and the intervals, are added to `d_origin` and `d_direction`.
+/// Per ray, a pass's samples' gradients (densities, colours), with `d_weights[k]` (when
+/// given) added to ray `k`'s weights' gradient; the rays' own gradients, from the expected
+/// point and the intervals, are added to `d_origin` and `d_direction`.
 fn sample_grads(
     rays: &[Ray],
     passes: &[&Pass],
     grads: &[PassGrad],
+    d_weights: Option<&[RayGrad]>,
     d_origin: &mut [Vec3],
     d_direction: &mut [Vec3],
 ) -> Vec<(Vec<f32>, Vec<Vec3>)> {
     (0..rays.len())
         .map(|k| {
-            let (ds, dc, d_o, d_d) = pass_backward(&rays[k], passes[k], &grads[k]);
+            let extra = d_weights.map_or(&[][..], |g| g[k].weights.as_slice());
+            let (ds, dc, d_o, d_d) = pass_backward(&rays[k], passes[k], &grads[k], extra);
             d_origin[k] += d_o;
             d_direction[k] += d_d;
             (ds, dc)
@@ -567,16 +581,22 @@ fn chunk_grads(
             let gc: Vec<PassGrad> = grads.iter().map(|g| g.coarse).collect();
             let mut ts: Vec<Vec<f32>> = coarse.iter().map(|p| p.t.clone()).collect();
             let mut enc = encodings(&coarse);
+            let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
+            // The weights' own gradients are the last pass's.
+            let (last_c, last_f) = match fine {
+                Some(_) => (None, Some(grads)),
+                None => (Some(grads), None),
+            };
             let mut g = if fields.proposal {
                 proposal_grads(&coarse, grads)
             } else {
-                sample_grads(rays, &coarse, &gc, &mut d_origin, &mut d_direction)
+                sample_grads(rays, &coarse, &gc, last_c, &mut d_origin, &mut d_direction)
             };
-            let fine: Option<Vec<&Pass>> = renders.iter().map(|r| r.fine.as_ref()).collect();
             let mut own_fine = None;
             if let Some(fine) = fine {
                 let gf: Vec<PassGrad> = grads.iter().map(|g| g.fine).collect();
-                let g_fine = sample_grads(rays, &fine, &gf, &mut d_origin, &mut d_direction);
+                let g_fine =
+                    sample_grads(rays, &fine, &gf, last_f, &mut d_origin, &mut d_direction);
                 if fields.shared {
                     // merge_reused's order: per ray, the coarse samples, then the new ones.
                     let both: Vec<&Pass> = coarse
@@ -819,6 +839,7 @@ mod tests {
                 coarse: g,
                 fine: PassGrad::default(),
                 proposal: Vec::new(),
+                weights: Vec::new(),
             };
             rs.len()
         ];
@@ -898,6 +919,7 @@ mod tests {
                     },
                     fine: g,
                     proposal: Vec::new(),
+                    weights: Vec::new(),
                 }
             })
             .collect();
@@ -914,6 +936,7 @@ mod tests {
                 },
                 fine: PassGrad::default(),
                 proposal: Vec::new(),
+                weights: Vec::new(),
             })
             .collect();
         let an = render_backward(fields, &rs, &renders, &grads);
@@ -969,6 +992,7 @@ mod tests {
                     point: 0.1 * Vec3::new(c[9], c[10], c[11]),
                 },
                 proposal: Vec::new(),
+                weights: Vec::new(),
             })
             .collect();
         let shared = Fields::new(&a, None);
@@ -1022,6 +1046,37 @@ mod tests {
         }
     }
 
+    /// The analytic gradients `an` of `field`'s parameters against central differences of
+    /// `loss` (tolerance 2 % + 1e-4): in the table, the hidden layer's weight and the head's
+    /// weight, each one's two entries of the largest gradient.
+    fn check_param_grads(an: &[Vec<f32>], field: &Field, loss: impl Fn(&Field) -> f64, what: &str) {
+        let mut checked = 0;
+        for tensor in [0, 1, an.len() - 2] {
+            let an = &an[tensor];
+            let mut order: Vec<usize> = (0..an.len()).collect();
+            order.sort_by(|a, b| an[*b].abs().total_cmp(&an[*a].abs()));
+            for &i in &order[..2] {
+                let h = 1e-3f32;
+                let bump = |sign: f32| {
+                    let mut q = field.clone();
+                    q.params_mut()[tensor][i] += sign * h;
+                    loss(&q)
+                };
+                let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(h));
+                let a = f64::from(an[i]);
+                assert!(
+                    (fd - a).abs() < 0.02 * a.abs().max(fd.abs()) + 1e-4,
+                    "{what}, tensor {tensor} entry {i}: analytic {a} vs finite difference {fd}"
+                );
+                checked += usize::from(a.abs() > 1e-3);
+            }
+        }
+        assert!(
+            checked >= 4,
+            "{what}: too few parameters with a gradient to check"
+        );
+    }
+
     /// With a proposal field, the fine pass renders only the samples drawn from the proposal's
     /// weights, through the main field; the interlevel loss's gradient reaches the proposal
     /// field's parameters, matching central differences of that loss at the main pass's
@@ -1066,30 +1121,50 @@ mod tests {
                 .all(|v| *v == Vec3::ZERO)
         );
         assert!(g.fine.iter().flatten().all(|v| *v == 0.0));
-        // The table, the hidden layer's weight and the head's weight: each one's two entries
-        // of the largest gradient.
-        let mut checked = 0;
-        for tensor in [0, 1, g.coarse.len() - 2] {
-            let an = &g.coarse[tensor];
-            let mut order: Vec<usize> = (0..an.len()).collect();
-            order.sort_by(|a, b| an[*b].abs().total_cmp(&an[*a].abs()));
-            for &i in &order[..2] {
-                let h = 1e-3f32;
-                let bump = |sign: f32| {
-                    let mut q = p.clone();
-                    q.params_mut()[tensor][i] += sign * h;
-                    loss_of(&q).0
-                };
-                let fd = (bump(1.0) - bump(-1.0)) / (2.0 * f64::from(h));
-                let a = f64::from(an[i]);
-                assert!(
-                    (fd - a).abs() < 0.02 * a.abs().max(fd.abs()) + 1e-4,
-                    "tensor {tensor} entry {i}: analytic {a} vs finite difference {fd}"
-                );
-                checked += usize::from(a.abs() > 1e-3);
+        check_param_grads(&g.coarse, &p, |q| loss_of(q).0, "proposal field");
+    }
+
+    /// The gradient with respect to the last pass's weights (the distortion loss's) reaches
+    /// the field that renders that pass: with one field and coarse samples alone, and with a
+    /// proposal field in front of the main one (whose samples the main field's parameters do
+    /// not move). Against central differences of the loss (tolerance 2 % + 1e-4).
+    #[test]
+    fn the_weights_gradient_reaches_the_last_pass_field() {
+        use super::super::distortion::distortion;
+        let (p, m) = (field(1), field(3));
+        let rs = rays(70);
+        fn with<'a>(p: &'a Field, f: &'a Field, proposal: bool) -> (Fields<'a>, Sampling) {
+            if proposal {
+                (Fields::with_proposal(p, f), FINE)
+            } else {
+                (Fields::new(f, None), Sampling { fine: 0, ..FINE })
             }
         }
-        assert!(checked >= 4, "too few parameters with a gradient to check");
+        for proposal in [false, true] {
+            let loss_of = |f: &Field| -> (f64, Vec<RayRender>, Vec<RayGrad>) {
+                let (fields, s) = with(&p, f, proposal);
+                let renders = render(fields, &rs, s, 3);
+                let mut sum = 0.0;
+                let grads = renders
+                    .iter()
+                    .map(|r| {
+                        let (l, d) = distortion(&r.last().t, &r.last().out.weights);
+                        sum += f64::from(l);
+                        RayGrad {
+                            weights: d,
+                            ..RayGrad::default()
+                        }
+                    })
+                    .collect();
+                (sum, renders, grads)
+            };
+            let (loss, renders, grads) = loss_of(&m);
+            assert!(loss > 0.0, "no weight on any ray: nothing to test");
+            let (fields, _) = with(&p, &m, proposal);
+            let g = render_backward(fields, &rs, &renders, &grads);
+            let main = if proposal { &g.fine } else { &g.coarse };
+            check_param_grads(main, &m, |q| loss_of(q).0, &format!("proposal {proposal}"));
+        }
     }
 
     #[test]
@@ -1117,6 +1192,7 @@ mod tests {
                     point: Vec3::new(0.0, 0.0, 1.0),
                 },
                 proposal: Vec::new(),
+                weights: Vec::new(),
             })
             .collect();
         let g2 = render_backward(fields, &rs, &renders, &grads);

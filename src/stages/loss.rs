@@ -49,6 +49,9 @@ pub struct LossConfig {
     /// correspondence gives `c² ln(1 + s / c²)` of its squared distances `s`, so that a wrong
     /// match's pull fades (0: the paper's squared distances).
     pub l3d_cauchy: f32,
+    /// Weight of mip-NeRF 360's distortion loss on the last pass's weights, ours (nerfacto:
+    /// 0.002; 0: none). It gathers each ray's weights, against floaters.
+    pub distortion: f32,
     /// Cut the gradient into the poses (an ablation: poses then never move; nor does the
     /// epipolar polish move them).
     pub freeze_poses: bool,
@@ -66,6 +69,7 @@ impl Default for LossConfig {
             eps: 1e-8,
             interlevel: 1.0,
             l3d_cauchy: 0.0,
+            distortion: 0.0,
             freeze_poses: false,
         }
     }
@@ -99,6 +103,7 @@ impl LossConfig {
         check("loss.beta", self.beta, Bound::NonNegative)?;
         check("loss.interlevel", self.interlevel, Bound::NonNegative)?;
         check("loss.l3d_cauchy", self.l3d_cauchy, Bound::NonNegative)?;
+        check("loss.distortion", self.distortion, Bound::NonNegative)?;
         check("loss.beta2", self.beta2, Bound::BelowOne)?;
         check("loss.eps", self.eps, Bound::Positive)?;
         check("loss.decay_rate", self.decay_rate, Bound::Fraction)
@@ -156,6 +161,7 @@ fn loss_system(
         beta: cfg.beta,
         proposal: render_cfg.proposal.then_some(cfg.interlevel),
         l3d_cauchy: (cfg.l3d_cauchy > 0.0).then_some(cfg.l3d_cauchy),
+        distortion: (cfg.distortion > 0.0).then_some(cfg.distortion),
     };
     let (terms, grads) = sanerf_loss(&renders.0, &b.target, &b.keypoints, w);
     let diverged = |what: &str| PipelineError::Diverged {
@@ -256,16 +262,17 @@ fn loss_system(
     }
     state.step = step.0 + 1;
     let w = log.writer()?;
-    for (topic, value) in [
-        ("/loss/total", terms.total),
-        ("/loss/pr", terms.pr),
-        ("/loss/l3d", terms.l3d),
-        ("/loss/lr", lr),
-        ("/loss/interlevel", terms.interlevel),
-    ]
-    .into_iter()
-    .take(if render_cfg.proposal { 5 } else { 4 })
-    {
+    for (topic, value, logged) in [
+        ("/loss/total", terms.total, true),
+        ("/loss/pr", terms.pr, true),
+        ("/loss/l3d", terms.l3d, true),
+        ("/loss/lr", lr, true),
+        ("/loss/interlevel", terms.interlevel, render_cfg.proposal),
+        ("/loss/distortion", terms.distortion, cfg.distortion > 0.0),
+    ] {
+        if !logged {
+            continue;
+        }
         w.write(
             topic,
             &Scalar {

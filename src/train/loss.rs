@@ -11,10 +11,13 @@
 //!
 //! With a proposal field rendering the coarse pass, that pass enters neither term: it takes
 //! the interlevel loss ([`crate::render::proposal`]), a mean over rays, with its own weight.
+//! The distortion loss ([`crate::render::distortion`], ours), where weighted, is a mean over
+//! rays of the last pass's.
 
 use glam::Vec3;
 
 use crate::render::batch::{Pass, PassGrad, RayGrad, RayRender};
+use crate::render::distortion::distortion;
 use crate::render::proposal::interlevel;
 
 /// The loss weights.
@@ -29,6 +32,9 @@ pub struct LossWeights {
     /// `L_3D`'s Cauchy scale, in the rays' space (the module's documentation); `None`: the
     /// paper's squared distances.
     pub l3d_cauchy: Option<f32>,
+    /// The distortion loss's weight ([`crate::render::distortion`]; ours), on the last pass;
+    /// `None`: no distortion loss.
+    pub distortion: Option<f32>,
 }
 
 /// The loss's terms for a batch.
@@ -42,6 +48,8 @@ pub struct LossTerms {
     pub l3d: f32,
     /// The interlevel loss (with a proposal field; else 0).
     pub interlevel: f32,
+    /// The distortion loss (with its weight; else 0).
+    pub distortion: f32,
     /// The last pass's colour MSE (for the training PSNR).
     pub mse: f32,
     /// Correspondences whose three points existed.
@@ -141,8 +149,20 @@ pub fn sanerf_loss(
         }
         terms.interlevel = sum / n;
     }
-    terms.total =
-        w.alpha * terms.pr + w.beta * terms.l3d + proposal.unwrap_or(0.0) * terms.interlevel;
+    if let Some(weight) = w.distortion {
+        let mut sum = 0.0;
+        for (r, g) in renders.iter().zip(&mut grads) {
+            let f = r.last();
+            let (loss, d) = distortion(&f.t, &f.out.weights);
+            sum += loss;
+            g.weights = d.into_iter().map(|v| weight * v / n).collect();
+        }
+        terms.distortion = sum / n;
+    }
+    terms.total = w.alpha * terms.pr
+        + w.beta * terms.l3d
+        + proposal.unwrap_or(0.0) * terms.interlevel
+        + w.distortion.unwrap_or(0.0) * terms.distortion;
     (terms, grads)
 }
 
@@ -191,6 +211,7 @@ mod tests {
                 beta: 0.5,
                 proposal: None,
                 l3d_cauchy: None,
+                distortion: None,
             },
         );
         // L_pr = (3 * 0.25 + 3 * 1 + 0) / 9.
@@ -205,6 +226,39 @@ mod tests {
             grads[0]
         );
         assert!((grads[1].coarse.out.rgb - Vec3::splat(2.0 / 9.0)).length() < 1e-6);
+    }
+
+    /// The distortion loss: the mean over rays of each last pass's, weighted into the total,
+    /// and its gradient with respect to each ray's weights, scaled by its weight over the rays.
+    #[test]
+    fn the_distortion_term_is_the_mean_of_the_rays_losses() {
+        use crate::render::distortion::distortion;
+        let renders = vec![ray(Vec3::splat(0.5), 1.0), ray(Vec3::ONE, 2.0)];
+        let target = vec![Vec3::ZERO; 2];
+        let w = |d: Option<f32>| LossWeights {
+            alpha: 1.0,
+            beta: 0.0,
+            proposal: None,
+            l3d_cauchy: None,
+            distortion: d,
+        };
+        let (none, plain) = sanerf_loss(&renders, &target, &[], w(None));
+        assert!(plain.iter().all(|g| g.weights.is_empty()));
+        let (terms, grads) = sanerf_loss(&renders, &target, &[], w(Some(0.3)));
+        let each: Vec<(f32, Vec<f32>)> = renders
+            .iter()
+            .map(|r| distortion(&r.coarse.t, &r.coarse.out.weights))
+            .collect();
+        let mean = (each[0].0 + each[1].0) / 2.0;
+        assert!(
+            mean > 0.0 && (terms.distortion - mean).abs() < 1e-6,
+            "{terms:?}"
+        );
+        assert!((terms.total - (none.total + 0.3 * mean)).abs() < 1e-5);
+        for (g, (_, d)) in grads.iter().zip(&each) {
+            let want: Vec<f32> = d.iter().map(|v| 0.3 * v / 2.0).collect();
+            assert_eq!(g.weights, want);
+        }
     }
 
     /// The Cauchy `L_3D`: its value at small distances is the squared one's, and its gradient
@@ -222,6 +276,7 @@ mod tests {
             beta: 0.7,
             proposal: None,
             l3d_cauchy: Some(c),
+            distortion: None,
         };
         // sq = 0.09 + 0.49 + 1 = 1.58; with c = 100 the term is sq to 1e-4.
         let (far, _) = sanerf_loss(&renders, &target, &[[0, 1, 2]], w(100.0));

@@ -108,6 +108,7 @@ pub fn refine_pose(
                         .as_ref()
                         .map_or_else(PassGrad::default, |f| pass(f.out.rgb)),
                     proposal: Vec::new(),
+                    weights: Vec::new(),
                 }
             })
             .collect();

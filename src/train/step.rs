@@ -155,6 +155,7 @@ mod tests {
                 beta: 1.0,
                 proposal: None,
                 l3d_cauchy: None,
+                distortion: None,
             };
             let (terms, grads) = sanerf_loss(&renders, &batch.target, &batch.keypoints, w);
             (terms.total, batch, renders, grads)

@@ -837,9 +837,7 @@ mod tests {
         let grads = vec![
             RayGrad {
                 coarse: g,
-                fine: PassGrad::default(),
-                proposal: Vec::new(),
-                weights: Vec::new(),
+                ..RayGrad::default()
             };
             rs.len()
         ];
@@ -918,8 +916,7 @@ mod tests {
                         point: 0.5 * *wp,
                     },
                     fine: g,
-                    proposal: Vec::new(),
-                    weights: Vec::new(),
+                    ..RayGrad::default()
                 }
             })
             .collect();
@@ -934,9 +931,7 @@ mod tests {
                     },
                     point: g.coarse.point + g.fine.point,
                 },
-                fine: PassGrad::default(),
-                proposal: Vec::new(),
-                weights: Vec::new(),
+                ..RayGrad::default()
             })
             .collect();
         let an = render_backward(fields, &rs, &renders, &grads);
@@ -991,8 +986,7 @@ mod tests {
                     },
                     point: 0.1 * Vec3::new(c[9], c[10], c[11]),
                 },
-                proposal: Vec::new(),
-                weights: Vec::new(),
+                ..RayGrad::default()
             })
             .collect();
         let shared = Fields::new(&a, None);
@@ -1191,8 +1185,7 @@ mod tests {
                     },
                     point: Vec3::new(0.0, 0.0, 1.0),
                 },
-                proposal: Vec::new(),
-                weights: Vec::new(),
+                ..RayGrad::default()
             })
             .collect();
         let g2 = render_backward(fields, &rs, &renders, &grads);

@@ -232,7 +232,6 @@ mod tests {
     /// and its gradient with respect to each ray's weights, scaled by its weight over the rays.
     #[test]
     fn the_distortion_term_is_the_mean_of_the_rays_losses() {
-        use crate::render::distortion::distortion;
         let renders = vec![ray(Vec3::splat(0.5), 1.0), ray(Vec3::ONE, 2.0)];
         let target = vec![Vec3::ZERO; 2];
         let w = |d: Option<f32>| LossWeights {

@@ -107,8 +107,7 @@ pub fn refine_pose(
                         .fine
                         .as_ref()
                         .map_or_else(PassGrad::default, |f| pass(f.out.rgb)),
-                    proposal: Vec::new(),
-                    weights: Vec::new(),
+                    ..RayGrad::default()
                 }
             })
             .collect();

@@ -15,7 +15,9 @@
 //! wrapper. On the hash-grid field's shapes (6144 rows of 32 or 64 into 64 or 4, one thread)
 //! it ran the forward and input-gradient products 1.25-1.46x faster than `matrixmultiply`
 //! and the weight gradients at 0.86-1.04x; on the MLP field's 256-wide shapes 0.97-1.08x
-//! (a bench binary, five rounds each, medians, 2026-12-18).
+//! (a bench binary, five rounds each, medians, 2026-12-18). `gemm` runs AVX-512 only with its
+//! `nightly` feature, so where the CPU has AVX-512F the products with 16 to 64 outputs a row
+//! (the hash-grid field's, but for its 4-wide head) run our kernel (`gemm_avx512`) instead.
 
 pub mod adam;
 pub mod conv;
@@ -23,6 +25,8 @@ pub mod conv;
 mod conv_avx2;
 pub mod field;
 pub mod gemm;
+#[cfg(target_arch = "x86_64")]
+mod gemm_avx512;
 #[cfg(target_arch = "x86_64")]
 mod hash_avx2;
 pub mod hash_grid;

@@ -1,5 +1,5 @@
-//! A safe wrapper over `gemm::gemm` for row-major `f32` matrices; the narrow products (16 to
-//! 64 outputs a row) run our AVX-512 kernel (`gemm_avx512`) where the CPU has it.
+//! A safe wrapper over `gemm::gemm` for row-major `f32` matrices, or over our AVX-512 kernel
+//! (`gemm_avx512`) where the CPU has AVX-512F.
 #![expect(unsafe_code, reason = "gemm takes raw pointers and strides")]
 
 /// How an operand is stored.
@@ -114,9 +114,9 @@ unsafe fn gemm_into(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if super::simd() && super::gemm_avx512::takes(n) && super::gemm_avx512::available() {
-        // SAFETY: the CPU has AVX-512F and the kernel takes `n` (checked just above); the
-        // rest is this function's own contract, which the kernel's is.
+    if super::simd() && super::gemm_avx512::available() {
+        // SAFETY: the CPU has AVX-512F (checked just above); the rest is this function's own
+        // contract, which the kernel's is.
         unsafe { super::gemm_avx512::gemm(a, a_layout, b, b_layout, (m, k, n), alpha, beta, out) };
         return;
     }

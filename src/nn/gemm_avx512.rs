@@ -1,9 +1,9 @@
 //! An AVX-512 GEMM kernel (issue #4). `gemm` 0.18 has AVX-512 microkernels only behind its
 //! `nightly` feature, so on a stable toolchain it runs 8-lane AVX2 + FMA kernels; this one
-//! keeps `MR` rows of `16 * NV` outputs (up to 64) in registers, at most 24 of the 32 vectors,
-//! with one broadcast of `A` and one fused multiply-add a vector for each of `k` terms.
-//! [`super::gemm`] picks it where the CPU has AVX-512F and `n` is a multiple of 16; its tests
-//! check it against a naive product.
+//! keeps `MR` rows of up to 64 outputs (`NV` vectors of 16, the last one masked where the
+//! panel ends mid-vector) in registers, at most 24 of the 32 vectors, with one broadcast of
+//! `A` and one fused multiply-add a vector for each of `k` terms. [`super::gemm`] picks it
+//! where the CPU has AVX-512F; its tests check it against a naive product.
 //!
 //! Each output element is the sum of its `k` products in order of `k`, one fused
 //! multiply-add after another, whichever block of rows it falls in: a row's result does not
@@ -15,15 +15,15 @@
 )]
 
 use std::arch::x86_64::{
-    __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps,
-    _mm512_storeu_ps,
+    __m512, __mmask16, _mm512_fmadd_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
+    _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps,
 };
 
 use super::gemm::Layout;
 
 /// Terms of `k` per pass over the rows: the weight-gradient products sum over thousands of
-/// rows, and a pass's slice of `B` (256 rows of up to 64 floats, 64 KB) stays in L2 while
-/// every block of output rows reads it.
+/// rows, and a pass's slice of `B` (256 rows of `n`; 64 KB for the hash-grid field's 64)
+/// stays in L2 while every block of output rows reads it.
 const KC: usize = 256;
 
 /// Whether this CPU runs the kernel (AVX-512F; checked once, then cached by `std`).
@@ -31,18 +31,12 @@ pub(crate) fn available() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
 }
 
-/// Whether the kernel takes products with `n` outputs a row: a whole number of 16-lane
-/// vectors.
-pub(crate) fn takes(n: usize) -> bool {
-    n.is_multiple_of(16) && n > 0
-}
-
 /// `out (m x n) = alpha * op(a) * op(b) + beta * out`, as `super::gemm::gemm_into` states it.
 ///
 /// # Safety
-/// The CPU has AVX-512F ([`available`]) and [`takes`] `n`; `a` holds `m x k` floats and `b`
-/// `k x n`, with `k > 0`; `out` points to `m * n` writable floats that alias neither, and
-/// initialised where `beta` is not 0.
+/// The CPU has AVX-512F ([`available`]); `a` holds `m x k` floats and `b` `k x n`, with
+/// `k > 0`; `out` points to `m * n` writable floats that alias neither, and initialised where
+/// `beta` is not 0.
 #[expect(clippy::too_many_arguments, reason = "the BLAS signature, named")]
 pub(crate) unsafe fn gemm(
     a: &[f32],
@@ -110,7 +104,7 @@ struct Pass {
 
 /// Every row of `out` (`m` rows of `n`), `MR` at a time, then one at a time; each block of
 /// rows a panel of up to 64 outputs after another, so that the block's slice of `A` stays in
-/// L1 while the pass's slice of `B` (256 rows of `n`) stays in L2.
+/// L1 while the pass's slice of `B` stays in L2.
 ///
 /// # Safety
 /// As [`gemm`]'s, for the pass's terms.
@@ -120,18 +114,27 @@ unsafe fn rows<const MR: usize>(pass: &Pass, m: usize, out: *mut f32) {
     while i < m {
         let height = if i + MR <= m { MR } else { 1 };
         for j in (0..pass.n).step_by(64) {
-            // SAFETY: rows `i..i + height` lie inside `A`'s `m` rows and `out`'s, and
-            // columns `j..j + 16 * NV` inside `B`'s and `out`'s `n` (a multiple of 16).
+            let width = (pass.n - j).min(64);
+            // The last vector's lanes inside the panel (all 16 where it is whole).
+            let lanes = (width - 1) % 16 + 1;
+            let last = (u32::MAX >> (32 - lanes)) as __mmask16;
+            let at = Panel {
+                first: i,
+                col: j,
+                last,
+            };
+            // SAFETY: rows `i..i + height` lie inside `A`'s `m` rows and `out`'s, and the
+            // panel's `width` columns from `j` inside `B`'s and `out`'s `n`.
             unsafe {
-                match (height == MR, (pass.n - j).min(64) / 16) {
-                    (true, 1) => block::<MR, 1>(pass, (i, j), out),
-                    (true, 2) => block::<MR, 2>(pass, (i, j), out),
-                    (true, 3) => block::<MR, 3>(pass, (i, j), out),
-                    (true, _) => block::<MR, 4>(pass, (i, j), out),
-                    (false, 1) => block::<1, 1>(pass, (i, j), out),
-                    (false, 2) => block::<1, 2>(pass, (i, j), out),
-                    (false, 3) => block::<1, 3>(pass, (i, j), out),
-                    (false, _) => block::<1, 4>(pass, (i, j), out),
+                match (height == MR, width.div_ceil(16)) {
+                    (true, 1) => block::<MR, 1>(pass, &at, out),
+                    (true, 2) => block::<MR, 2>(pass, &at, out),
+                    (true, 3) => block::<MR, 3>(pass, &at, out),
+                    (true, _) => block::<MR, 4>(pass, &at, out),
+                    (false, 1) => block::<1, 1>(pass, &at, out),
+                    (false, 2) => block::<1, 2>(pass, &at, out),
+                    (false, 3) => block::<1, 3>(pass, &at, out),
+                    (false, _) => block::<1, 4>(pass, &at, out),
                 }
             }
         }
@@ -139,33 +142,39 @@ unsafe fn rows<const MR: usize>(pass: &Pass, m: usize, out: *mut f32) {
     }
 }
 
-/// Rows `first..first + MR`, columns `col..col + 16 * NV` of `out`: `alpha * sum over t of
-/// A[i][t] * B[t][j] + beta * out[i][j]`.
+/// Where a block writes: rows from `first`, columns from `col`, and the lanes of its last
+/// vector that lie inside the panel.
+struct Panel {
+    first: usize,
+    col: usize,
+    last: __mmask16,
+}
+
+/// Rows `first..first + MR`, columns `col..` (`NV` vectors, the last masked by `last`) of
+/// `out`: `alpha * sum over t of A[i][t] * B[t][j] + beta * out[i][j]`.
 ///
 /// # Safety
-/// As [`rows`], with `first + MR <= m` and `col + 16 * NV <= n`.
+/// As [`rows`], with `first + MR <= m` and the panel's lanes inside `n`.
 #[target_feature(enable = "avx512f")]
-unsafe fn block<const MR: usize, const NV: usize>(
-    pass: &Pass,
-    (first, col): (usize, usize),
-    out: *mut f32,
-) {
+unsafe fn block<const MR: usize, const NV: usize>(pass: &Pass, at: &Panel, out: *mut f32) {
+    let mask = |v: usize| if v + 1 == NV { at.last } else { u16::MAX };
     let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     let mut bv = [_mm512_setzero_ps(); NV];
-    // SAFETY: every pointer formed below is inside its operand: `A`'s rows `first..first +
-    // MR` and terms `0..kc` of this pass, `B`'s rows `0..kc` and `out`'s rows `first..first +
-    // MR`, each at columns `col..col + 16 * NV`; `out` is read only where `beta` is not 0,
-    // where the caller has initialised it.
+    // SAFETY: every pointer formed below is inside its operand, where its lanes are not
+    // masked off (masked lanes are neither read nor written, and do not fault): `A`'s rows
+    // `first..first + MR` and terms `0..kc` of this pass, `B`'s rows `0..kc` and `out`'s rows
+    // `first..first + MR`, each at the panel's columns; `out` is read only where `beta` is not
+    // 0, where the caller has initialised it.
     unsafe {
-        let a = pass.a.add(first * pass.rsa);
+        let a = pass.a.add(at.first * pass.rsa);
         for t in 0..pass.kc {
-            let bt = pass.b.add(t * pass.n + col);
+            let bt = pass.b.add(t * pass.n + at.col);
             for (v, b) in bv.iter_mut().enumerate() {
-                *b = _mm512_loadu_ps(bt.add(16 * v));
+                *b = _mm512_maskz_loadu_ps(mask(v), bt.add(16 * v));
             }
-            let at = a.add(t * pass.csa);
+            let a_t = a.add(t * pass.csa);
             for (r, acc) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*at.add(r * pass.rsa));
+                let av = _mm512_set1_ps(*a_t.add(r * pass.rsa));
                 for (acc, b) in acc.iter_mut().zip(&bv) {
                     *acc = _mm512_fmadd_ps(av, *b, *acc);
                 }
@@ -173,16 +182,16 @@ unsafe fn block<const MR: usize, const NV: usize>(
         }
         let (alpha, beta) = (_mm512_set1_ps(pass.alpha), _mm512_set1_ps(pass.beta));
         for (r, acc) in acc.iter().enumerate() {
-            let row = out.add((first + r) * pass.n + col);
+            let row = out.add((at.first + r) * pass.n + at.col);
             for (v, acc) in acc.iter().enumerate() {
                 let o = row.add(16 * v);
                 let scaled: __m512 = _mm512_mul_ps(alpha, *acc);
                 let value = if pass.beta == 0.0 {
                     scaled
                 } else {
-                    _mm512_fmadd_ps(beta, _mm512_loadu_ps(o), scaled)
+                    _mm512_fmadd_ps(beta, _mm512_maskz_loadu_ps(mask(v), o), scaled)
                 };
-                _mm512_storeu_ps(o, value);
+                _mm512_mask_storeu_ps(o, mask(v), value);
             }
         }
     }
@@ -249,6 +258,10 @@ mod tests {
             (64, 600, 64),
             (9, 300, 256),
             (14, 20, 80),
+            (19, 63, 4),
+            (7, 33, 63),
+            (13, 5, 100),
+            (6, 70, 1),
             (25, 64, 32),
             (17, 4, 48),
             (30, 257, 16),

@@ -16,8 +16,8 @@
 //! it ran the forward and input-gradient products 1.25-1.46x faster than `matrixmultiply`
 //! and the weight gradients at 0.86-1.04x; on the MLP field's 256-wide shapes 0.97-1.08x
 //! (a bench binary, five rounds each, medians, 2026-12-18). `gemm` runs AVX-512 only with its
-//! `nightly` feature, so where the CPU has AVX-512F the products with 16 to 64 outputs a row
-//! (the hash-grid field's, but for its 4-wide head) run our kernel (`gemm_avx512`) instead.
+//! `nightly` feature, so where the CPU has AVX-512F every product runs our kernel
+//! (`gemm_avx512`) instead.
 
 pub mod adam;
 pub mod conv;

@@ -34,7 +34,8 @@ pub mod layers;
 pub mod pose_net;
 
 /// Whether the kernels that have SIMD versions run them, where the CPU has them (see
-/// `hash_avx2`, `conv_avx2` and Adam's AVX loop): unless `SANERF_SCALAR` is set to `1` (read once).
+/// `hash_avx2`, `conv_avx2`, `gemm_avx512` and Adam's AVX loop): unless `SANERF_SCALAR` is set to
+/// `1` (read once).
 pub(crate) fn simd() -> bool {
     static SCALAR: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     !*SCALAR.get_or_init(|| std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1"))

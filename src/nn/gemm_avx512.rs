@@ -52,8 +52,10 @@ pub(crate) unsafe fn gemm(
         Layout::Normal => (k, 1),
         Layout::Transposed => (1, m),
     };
-    // The kernel reads `B` a row of `n` at a time; a transposed `B` (a layer's weights, for
-    // the input gradient) is small next to the rows, and is copied row-major first.
+    // The kernel reads `B` a row of `n` at a time, so a transposed `B` is copied row-major
+    // first: `k x n` floats against the product's `m x k x n` multiply-adds (a dense layer's
+    // weights, for its input gradient; a convolution tile's im2col columns, for its weight
+    // gradient).
     let packed;
     let b = match b_layout {
         Layout::Normal => b,

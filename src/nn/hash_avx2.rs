@@ -28,6 +28,14 @@ use super::hash_grid::{FEATURES, Level, PRIMES, Target};
 const LANES: usize = 8;
 /// How many blocks ahead the kernels look corners up and prefetch their entries.
 const AHEAD_BLOCKS: usize = 2;
+/// How many points ahead the kernels prefetch their rows of the encoding (or its gradient).
+///
+/// A level's pass reads (or writes) two floats of each point's row of `width` floats, one
+/// cache line a point at a stride the hardware prefetchers did not follow: before these
+/// prefetches a fifth of the backward kernel's samples (`perf`) stalled on that load. With
+/// them, `sanerf-bench hash-grid` on the Zen 5 machine, 8 alternating pairs: backward
+/// 0.66x and forward 0.90x the time; 16 to 256 points ahead measured alike.
+const ROWS_AHEAD: usize = 64;
 
 /// Whether this CPU runs these kernels (AVX2; checked once, then cached by `std`).
 pub(crate) fn available() -> bool {
@@ -248,7 +256,10 @@ fn forward_avx2(
     out: &mut [f32],
 ) {
     let lwv = _mm256_set1_ps(lw);
+    let rows = Target::of(out);
     for_each_block(lv, points, &[Target::of(lv.table)], |first, n, b| {
+        (first + ROWS_AHEAD..first + ROWS_AHEAD + LANES)
+            .for_each(|p| rows.prefetch(p * width + col));
         let w = factors(b);
         let (mut a, mut c) = (_mm256_setzero_ps(), _mm256_setzero_ps());
         for k in 0..8 {
@@ -316,7 +327,10 @@ fn backward_avx2(
     if let Some(g) = grad.as_deref() {
         targets.push(Target::of(g));
     }
+    let rows = Target::of(d_enc);
     for_each_block(lv, points, &targets, |first, n, b| {
+        (first + ROWS_AHEAD..first + ROWS_AHEAD + LANES)
+            .for_each(|p| rows.prefetch(p * width + col));
         let (mut ga, mut gb) = ([0.0f32; LANES], [0.0f32; LANES]);
         for lane in 0..n {
             let row = (first + lane) * width + col;

@@ -1,5 +1,5 @@
 //! AVX2 kernels of the hash encoding ([`super::hash_grid`]), one level at a time: 8 points a
-//! vector, one point a lane, the 8 corners' entries loaded by gathers.
+//! vector, one point a lane, each corner's two features loaded as one 64-bit word a lane.
 //!
 //! They do the scalar kernels' arithmetic in the same order, with no fused multiply-add, so
 //! their results are the scalar kernels' bit for bit (the tests in `hash_grid` assert
@@ -8,16 +8,15 @@
 //! corner by corner, in the scalar kernel's order.
 #![expect(
     unsafe_code,
-    reason = "SIMD intrinsics, and gathers from a table through a raw pointer"
+    reason = "SIMD intrinsics, and loads from a table through a raw pointer"
 )]
 
 use std::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_castpd_ps,
-    _mm256_castps_pd, _mm256_castsi256_si128, _mm256_cvtepi32_ps, _mm256_cvttps_epi32,
-    _mm256_extracti128_si256, _mm256_i32gather_pd, _mm256_loadu_ps, _mm256_max_ps,
+    _mm256_castps_pd, _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_loadu_ps, _mm256_max_ps,
     _mm256_min_epi32, _mm256_min_ps, _mm256_mul_ps, _mm256_mullo_epi32, _mm256_permute4x64_pd,
-    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps, _mm256_slli_epi32,
-    _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps, _mm256_xor_si256,
+    _mm256_set_pd, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps,
+    _mm256_slli_epi32, _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps, _mm256_xor_si256,
 };
 
 use glam::Vec3;
@@ -43,34 +42,22 @@ pub(crate) fn available() -> bool {
 }
 
 /// A block of up to 8 points at one level: each corner's offset in the level's table (in
-/// floats: entry index times [`FEATURES`]) and the points' fractions in their cells.
+/// floats: entry index times [`FEATURES`]), corner-major, and the points' fractions in their
+/// cells.
 #[derive(Clone, Copy)]
 struct Block {
-    idx: [__m256i; 8],
+    off: [[u32; LANES]; 8],
     f: [__m256; 3],
 }
 
 impl Block {
-    /// The offsets as integers, corner-major.
-    #[target_feature(enable = "avx2")]
-    fn offsets(&self) -> [[u32; LANES]; 8] {
-        let mut out = [[0u32; LANES]; 8];
-        for (o, v) in out.iter_mut().zip(&self.idx) {
-            // SAFETY: `o` is 8 u32s, the 32 bytes that an unaligned store writes.
-            unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast(), *v) };
-        }
-        out
-    }
-
     /// Asks for the cache lines of every corner's entry in each target (a hint). Only the
     /// even corners: corner `k + 1` is the next vertex along x, whose entry is the next one
     /// (dense) or one whose index differs from `k`'s in the low bits only (`x ^ (x + 1)`,
     /// hashed), in the same cache line but for one cell in eight or so.
-    #[target_feature(enable = "avx2")]
     fn prefetch(&self, targets: &[Target]) {
-        let offsets = self.offsets();
         for t in targets {
-            for corner in offsets.iter().step_by(2) {
+            for corner in self.off.iter().step_by(2) {
                 corner.iter().for_each(|o| t.prefetch(*o as usize));
             }
         }
@@ -140,10 +127,12 @@ fn block(lv: &Level<'_>, points: &[Vec3]) -> Block {
         }
     }
     const _: () = assert!(FEATURES == 2, "the offsets double the entry index");
-    Block {
-        idx: idx.map(|i| _mm256_slli_epi32::<1>(i)),
-        f,
+    let mut off = [[0u32; LANES]; 8];
+    for (o, i) in off.iter_mut().zip(idx) {
+        // SAFETY: `o` is 8 u32s, the 32 bytes that an unaligned store writes.
+        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast(), _mm256_slli_epi32::<1>(i)) };
     }
+    Block { off, f }
 }
 
 /// The trilinear factors of a block: per axis, `[1 - f, f]`.
@@ -162,26 +151,29 @@ fn weight(w: &[[__m256; 2]; 3], k: usize) -> __m256 {
     )
 }
 
-/// The two features of every lane's corner at offsets `idx` of `table`.
+/// The two features of every lane's corner at offsets `off` of `table`.
 ///
 /// # Safety
-/// Every lane of `idx` is at most `table.len() - 2`.
+/// Every offset is at most `table.len() - 2`.
 #[target_feature(enable = "avx2")]
-unsafe fn entries(table: &[f32], idx: __m256i) -> (__m256, __m256) {
-    // Each corner's two features as one 64-bit element, four corners a gather: half the
-    // elements of two 32-bit gathers, which cost about a cycle an element here.
-    let p = table.as_ptr().cast::<f64>();
-    // SAFETY: the caller keeps each lane's offset, and the offset plus one, inside `table`:
-    // the 8 bytes at float `offset` (scale 4) are the two features.
-    let (lo, hi) = unsafe {
-        (
-            _mm256_castpd_ps(_mm256_i32gather_pd::<4>(p, _mm256_castsi256_si128(idx))),
-            _mm256_castpd_ps(_mm256_i32gather_pd::<4>(
-                p,
-                _mm256_extracti128_si256::<1>(idx),
-            )),
-        )
+unsafe fn entries(table: &[f32], off: &[u32; LANES]) -> (__m256, __m256) {
+    // Each corner's two features as one 64-bit load, four to a vector. On the Zen 5 machine
+    // (`sanerf-bench hash-grid`, medians of 8 alternating rounds) these took 12.8 / 27.6 ns a
+    // point and level (forward / backward) where 64-bit gathers (`_mm256_i32gather_pd`) took
+    // 13.4 / 30.7, and 512-bit gathers took 1.5x and 1.4x the gathers' time.
+    let pair = |lane: usize| {
+        // SAFETY: the caller keeps each offset, and the offset plus one, inside `table`: the
+        // 8 bytes at float `offset` are the two features.
+        unsafe {
+            table
+                .as_ptr()
+                .add(off[lane] as usize)
+                .cast::<f64>()
+                .read_unaligned()
+        }
     };
+    let lo = _mm256_castpd_ps(_mm256_set_pd(pair(3), pair(2), pair(1), pair(0)));
+    let hi = _mm256_castpd_ps(_mm256_set_pd(pair(7), pair(6), pair(5), pair(4)));
     // [a0 b0 a1 b1 | a2 b2 a3 b3] and [a4 b4 a5 b5 | a6 b6 a7 b7] -> [a0 a1 a4 a5 | a2 a3 a6 a7]
     // -> [a0 a1 a2 a3 | a4 a5 a6 a7], and the same for b.
     let order =
@@ -224,14 +216,14 @@ fn for_each_block(
     }
 }
 
-/// Checks that the level's offsets fit the gathers' signed 32-bit lanes.
+/// Checks that the level's offsets fit the signed 32-bit lanes that compute them.
 fn fits(lv: &Level<'_>) -> bool {
     lv.table.len() < i32::MAX as usize
 }
 
 /// `HashGrid::forward`'s work at one level: `lw` times the level's two features of each point,
 /// into columns `col` and `col + 1` of `out` (rows of `width`). False, with nothing written,
-/// where this CPU lacks AVX2 or the table is too large for the gathers.
+/// where this CPU lacks AVX2 or the table is too large for 32-bit offsets.
 pub(crate) fn forward_level(
     lv: &Level<'_>,
     points: &[Vec3],
@@ -267,7 +259,7 @@ fn forward_avx2(
             // SAFETY: `block` masks hashed offsets to the table and keeps dense ones inside
             // the level's (res + 1)^3 vertices, which fit it; each is twice an entry index,
             // so it and the next float are inside the level's table.
-            let (ea, eb) = unsafe { entries(lv.table, b.idx[k]) };
+            let (ea, eb) = unsafe { entries(lv.table, &b.off[k]) };
             a = _mm256_add_ps(a, _mm256_mul_ps(wk, ea));
             c = _mm256_add_ps(c, _mm256_mul_ps(wk, eb));
         }
@@ -289,7 +281,7 @@ fn forward_avx2(
 /// of `width`, this level's two features at `col`) times `lw`: each point's part of its
 /// gradient pushed onto `part`, and the table's gradient added into `grad` (the level's
 /// slice), each where given. False, with nothing done, where this CPU lacks AVX2 or the
-/// table is too large for the gathers.
+/// table is too large for 32-bit offsets.
 pub(crate) fn backward_level(
     lv: &Level<'_>,
     points: &[Vec3],
@@ -346,7 +338,7 @@ fn backward_avx2(
             let mut d = [_mm256_setzero_ps(); 3];
             for k in 0..8 {
                 // SAFETY: as in `forward_avx2`, the offsets lie inside the level's table.
-                let (ea, eb) = unsafe { entries(lv.table, b.idx[k]) };
+                let (ea, eb) = unsafe { entries(lv.table, &b.off[k]) };
                 let v = _mm256_add_ps(_mm256_mul_ps(ga, ea), _mm256_mul_ps(gb, eb));
                 let bits = [k & 1, (k >> 1) & 1, (k >> 2) & 1];
                 let others = [
@@ -380,7 +372,7 @@ fn backward_avx2(
                     _mm256_storeu_ps(wb[k].as_mut_ptr(), _mm256_mul_ps(wk, gb));
                 }
             }
-            let offsets = b.offsets();
+            let offsets = &b.off;
             let p = g.as_mut_ptr();
             for lane in 0..n {
                 for k in 0..8 {

@@ -14,9 +14,10 @@
 use std::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_castpd_ps,
     _mm256_castps_pd, _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_loadu_ps, _mm256_max_ps,
-    _mm256_min_epi32, _mm256_min_ps, _mm256_mul_ps, _mm256_mullo_epi32, _mm256_permute4x64_pd,
-    _mm256_set_pd, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps,
-    _mm256_slli_epi32, _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps, _mm256_xor_si256,
+    _mm256_min_epi32, _mm256_min_ps, _mm256_mul_ps, _mm256_mullo_epi32, _mm256_permute2f128_ps,
+    _mm256_permute4x64_pd, _mm256_set_pd, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps,
+    _mm256_shuffle_ps, _mm256_slli_epi32, _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps,
+    _mm256_unpackhi_ps, _mm256_unpacklo_ps, _mm256_xor_si256,
 };
 
 use glam::Vec3;
@@ -363,13 +364,21 @@ fn backward_avx2(
             part.extend((0..n).map(|l| Vec3::new(out[0][l], out[1][l], out[2][l])));
         }
         if let Some(g) = grad.as_deref_mut() {
-            let (mut wa, mut wb) = ([[0.0f32; LANES]; 8], [[0.0f32; LANES]; 8]);
-            for k in 0..8 {
+            // Each corner's `(w_k ga, w_k gb)`, lane by lane as pairs, so that the scatter reads
+            // a lane's pair as one 64-bit word.
+            let mut pairs = [[0.0f32; 2 * LANES]; 8];
+            for (k, row) in pairs.iter_mut().enumerate() {
                 let wk = weight(&w, k);
-                // SAFETY: each row is 8 f32s, the 32 bytes an unaligned store writes.
+                let (pa, pb) = (_mm256_mul_ps(wk, ga), _mm256_mul_ps(wk, gb));
+                // [a0 b0 a1 b1 | a4 b4 a5 b5] and [a2 b2 a3 b3 | a6 b6 a7 b7]
+                let (lo, hi) = (_mm256_unpacklo_ps(pa, pb), _mm256_unpackhi_ps(pa, pb));
+                // SAFETY: each row is 16 f32s, the two 32-byte unaligned stores' 64 bytes.
                 unsafe {
-                    _mm256_storeu_ps(wa[k].as_mut_ptr(), _mm256_mul_ps(wk, ga));
-                    _mm256_storeu_ps(wb[k].as_mut_ptr(), _mm256_mul_ps(wk, gb));
+                    _mm256_storeu_ps(row.as_mut_ptr(), _mm256_permute2f128_ps::<0x20>(lo, hi));
+                    _mm256_storeu_ps(
+                        row.as_mut_ptr().add(LANES),
+                        _mm256_permute2f128_ps::<0x31>(lo, hi),
+                    );
                 }
             }
             let offsets = &b.off;
@@ -380,8 +389,8 @@ fn backward_avx2(
                     // SAFETY: as in `forward_avx2`, each offset and the next float lie inside
                     // the level's table, whose length `g` has.
                     unsafe {
-                        *p.add(i) += wa[k][lane];
-                        *p.add(i + 1) += wb[k][lane];
+                        *p.add(i) += pairs[k][2 * lane];
+                        *p.add(i + 1) += pairs[k][2 * lane + 1];
                     }
                 }
             }

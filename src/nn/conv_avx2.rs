@@ -28,7 +28,7 @@ const LANES: usize = 8;
 /// Vectors of output channels a kernel computes at once.
 const V: usize = 2;
 /// Output channels a kernel computes at once.
-const GROUP: usize = V * LANES;
+pub(crate) const GROUP: usize = V * LANES;
 /// Pixels a forward block computes at once (`V * PIXELS` accumulators).
 const PIXELS: usize = 6;
 /// The most outputs (or, for the input gradient, inputs) a layer may have for these kernels:
@@ -71,12 +71,12 @@ pub(crate) struct Shape {
 /// An image zero-padded by `p` on every side: `channels x ph x pw`, `ph = h + 2p`,
 /// `pw = w + 2p`, and each tap's offset within it.
 pub(crate) struct Padded {
-    data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
     pw: usize,
     /// Taps a channel: `k * k`.
-    per_channel: usize,
+    pub(crate) per_channel: usize,
     /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`.
-    taps: Vec<usize>,
+    pub(crate) taps: Vec<usize>,
 }
 
 impl Padded {
@@ -108,7 +108,7 @@ impl Padded {
     }
 
     /// Where output pixel `(oy, ox)`'s window starts.
-    fn base(&self, s: &Shape, oy: usize, ox: usize) -> usize {
+    pub(crate) fn base(&self, s: &Shape, oy: usize, ox: usize) -> usize {
         oy * s.stride * self.pw + ox * s.stride
     }
 
@@ -153,8 +153,13 @@ pub(crate) fn forward_rows(
     assert_eq!(bias.len(), s.outputs, "one bias an output");
     x.check(s, &rows);
     let mut y = vec![0.0; s.outputs * rows.len() * s.ow];
-    // SAFETY: the CPU has AVX2 and FMA (asserted above).
-    unsafe { forward_kernel(s, x, wt, bias, rows, &mut y) };
+    if super::conv_avx512::available() {
+        // SAFETY: the CPU has AVX-512F (checked), and the taps and weights were checked above.
+        unsafe { super::conv_avx512::forward_kernel(s, x, wt, bias, rows, &mut y) };
+    } else {
+        // SAFETY: the CPU has AVX2 and FMA (asserted above).
+        unsafe { forward_kernel(s, x, wt, bias, rows, &mut y) };
+    }
     y
 }
 
@@ -163,7 +168,7 @@ pub(crate) fn forward_rows(
 /// channels in `partial`), so that the weights a pass reads (one channel's taps, 3 KB for
 /// the first layer) stay in L1 beside the input rows; the order of the sums is the taps'.
 #[target_feature(enable = "avx2,fma")]
-fn forward_kernel(
+pub(crate) fn forward_kernel(
     s: &Shape,
     x: &Padded,
     wt: &[f32],
@@ -256,21 +261,32 @@ pub(crate) fn weight_grad_rows(s: &Shape, x: &Padded, dy: &[f32], rows: Range<us
     );
     x.check(s, &rows);
     let mut dw = vec![0.0; s.outputs * x.taps.len()];
-    // SAFETY: the CPU has AVX2 and FMA (asserted above).
-    unsafe { weight_grad_kernel(s, x, dy, rows, &mut dw) };
-    dw
-}
-
-/// [`weight_grad_rows`], one group of outputs at a time, [`TAPS`] taps a block (then one at a
-/// time).
-#[target_feature(enable = "avx2,fma")]
-fn weight_grad_kernel(s: &Shape, x: &Padded, dy: &[f32], rows: Range<usize>, dw: &mut [f32]) {
-    let taps = x.taps.len();
     let bases: Vec<usize> = rows
         .flat_map(|oy| (0..s.ow).map(move |ox| (oy, ox)))
         .map(|(oy, ox)| x.base(s, oy, ox))
         .collect();
-    for g in 0..s.outputs / GROUP {
+    if super::conv_avx512::available() {
+        // SAFETY: the CPU has AVX-512F (checked), and the rows' taps were checked above.
+        unsafe { super::conv_avx512::weight_grad_kernel(s.outputs, x, dy, &bases, &mut dw) };
+    } else {
+        // SAFETY: the CPU has AVX2 and FMA (asserted above).
+        unsafe { weight_grad_kernel(s.outputs, x, dy, &bases, &mut dw) };
+    }
+    dw
+}
+
+/// [`weight_grad_rows`], one group of outputs at a time, [`TAPS`] taps a block (then one at a
+/// time); `bases` holds each pixel's window start.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn weight_grad_kernel(
+    outputs: usize,
+    x: &Padded,
+    dy: &[f32],
+    bases: &[usize],
+    dw: &mut [f32],
+) {
+    let taps = x.taps.len();
+    for g in 0..outputs / GROUP {
         let mut store = |acc: &[[__m256; V]], first: usize| {
             for (t, a) in acc.iter().enumerate() {
                 for (v, a) in a.iter().enumerate() {
@@ -280,16 +296,16 @@ fn weight_grad_kernel(s: &Shape, x: &Padded, dy: &[f32], rows: Range<usize>, dw:
                 }
             }
         };
-        let group = (s.outputs, g * GROUP);
+        let group = (outputs, g * GROUP);
         let mut first = 0;
         while first + TAPS <= taps {
-            let acc = tap_block::<TAPS>(x, &x.taps[first..first + TAPS], dy, group, &bases);
+            let acc = tap_block::<TAPS>(x, &x.taps[first..first + TAPS], dy, group, bases);
             store(&acc, first);
             first += TAPS;
         }
         for first in first..taps {
             store(
-                &tap_block::<1>(x, &x.taps[first..=first], dy, group, &bases),
+                &tap_block::<1>(x, &x.taps[first..=first], dy, group, bases),
                 first,
             );
         }

@@ -4,7 +4,9 @@
 //! - [`layers`]: dense, ReLU, softplus, sigmoid and positional encoding, each with a
 //!   hand-written backward pass checked against finite differences.
 //! - [`conv`]: Conv2d (im2col + GEMM, or direct AVX2 kernels for the layers with 16, 32 or
-//!   64 outputs, `conv_avx2`) and global average pooling, with backward passes.
+//!   64 outputs, `conv_avx2`, whose forward and weight-gradient kernels run as AVX-512,
+//!   `conv_avx512`, bit for bit the same, where the CPU has it) and global average pooling,
+//!   with backward passes.
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
 //! - [`hash_grid`]: instant-ngp's multiresolution hash encoding, forward and backward; its
@@ -23,6 +25,8 @@ pub mod adam;
 pub mod conv;
 #[cfg(target_arch = "x86_64")]
 mod conv_avx2;
+#[cfg(target_arch = "x86_64")]
+mod conv_avx512;
 pub mod field;
 pub mod gemm;
 #[cfg(target_arch = "x86_64")]
@@ -34,8 +38,8 @@ pub mod layers;
 pub mod pose_net;
 
 /// Whether the kernels that have SIMD versions run them, where the CPU has them (see
-/// `hash_avx2`, `conv_avx2`, `gemm_avx512` and Adam's AVX loop): unless `SANERF_SCALAR` is set to
-/// `1` (read once).
+/// `hash_avx2`, `conv_avx2` and `conv_avx512`, `gemm_avx512` and Adam's AVX loop): unless
+/// `SANERF_SCALAR` is set to `1` (read once).
 pub(crate) fn simd() -> bool {
     static SCALAR: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     !*SCALAR.get_or_init(|| std::env::var("SANERF_SCALAR").is_ok_and(|v| v == "1"))

@@ -1,0 +1,285 @@
+//! AVX-512 versions of `conv_avx2`'s forward and weight-gradient kernels: a group of 16
+//! output channels is one 512-bit vector, so each tap's weights (or each pixel's output
+//! gradient) are one load and each input value one broadcast fused multiply-add, over blocks
+//! of [`PIXELS`] pixels (or [`TAPS`] taps).
+//!
+//! Every lane does the AVX2 kernel's fused multiply-adds in the same order (forward: from the
+//! bias, input channel by channel, tap by tap; weight gradient: pixel by pixel), so the
+//! results are the AVX2 kernels' bit for bit (the tests below assert it): a CPU with AVX-512
+//! changes no result of the pose net.
+#![expect(
+    unsafe_code,
+    reason = "SIMD intrinsics, and unchecked reads of the padded input"
+)]
+
+use std::arch::x86_64::{
+    __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+};
+use std::ops::Range;
+
+use super::conv_avx2::{GROUP, Padded, Shape};
+
+/// Pixels a forward block computes at once (one accumulator each).
+const PIXELS: usize = 12;
+/// Taps a weight-gradient block computes at once (one accumulator each).
+const TAPS: usize = 12;
+
+/// Whether this CPU runs this kernel (AVX-512F; checked once, then cached by `std`).
+pub(crate) fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+/// `conv_avx2::forward_rows`' sums into `y` (zeroed, `outputs x rows * ow`).
+///
+/// # Safety
+/// The CPU has AVX-512F; the caller has checked the taps of `rows` against `x`
+/// (`Padded::check`) and the weights' length.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn forward_kernel(
+    s: &Shape,
+    x: &Padded,
+    wt: &[f32],
+    bias: &[f32],
+    rows: Range<usize>,
+    y: &mut [f32],
+) {
+    let n = rows.len() * s.ow;
+    let kk = x.per_channel;
+    let groups = wt
+        .chunks_exact(x.taps.len() * GROUP)
+        .zip(bias.chunks_exact(GROUP));
+    for (g, (wt, bias)) in groups.enumerate() {
+        // SAFETY: `bias` holds `GROUP` (16) floats.
+        let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
+        let mut partial = vec![b; s.ow];
+        for (t, oy) in rows.clone().enumerate() {
+            partial.fill(b);
+            for (wt, taps) in wt.chunks_exact(kk * GROUP).zip(x.taps.chunks_exact(kk)) {
+                let mut blocks = partial.chunks_exact_mut(PIXELS);
+                for (i, acc) in blocks.by_ref().enumerate() {
+                    let base = x.base(s, oy, i * PIXELS);
+                    let start = std::array::from_fn(|j| acc[j]);
+                    // SAFETY: the caller checked every tap of these pixels.
+                    let sums = unsafe { pixels::<PIXELS>(x, (wt, taps), start, base, s.stride) };
+                    acc.copy_from_slice(&sums);
+                }
+                let done = s.ow - s.ow % PIXELS;
+                for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
+                    let base = x.base(s, oy, done + j);
+                    // SAFETY: as above.
+                    *acc = unsafe { pixels::<1>(x, (wt, taps), [*acc], base, s.stride)[0] };
+                }
+            }
+            for (ox, a) in partial.iter().enumerate() {
+                for (l, value) in lanes(*a).into_iter().enumerate() {
+                    y[(g * GROUP + l) * n + t * s.ow + ox] = value;
+                }
+            }
+        }
+    }
+}
+
+/// `P` output pixels, `stride` apart from the window at `base`: each tap's weight vector
+/// (`taps.0`, a row of `GROUP` a tap) times each pixel's input at the tap's offset
+/// (`taps.1`), onto `acc`.
+///
+/// # Safety
+/// Every tap of the `P` pixels lies inside `x`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pixels<const P: usize>(
+    x: &Padded,
+    (wt, taps): (&[f32], &[usize]),
+    mut acc: [__m512; P],
+    base: usize,
+    stride: usize,
+) -> [__m512; P] {
+    let data = x.data.as_ptr();
+    for (w, off) in wt.chunks_exact(GROUP).zip(taps) {
+        // SAFETY: each chunk holds `GROUP` (16) floats.
+        let w = unsafe { _mm512_loadu_ps(w.as_ptr()) };
+        for (j, a) in acc.iter_mut().enumerate() {
+            // SAFETY: the caller bounds every pixel's every tap by the data's length.
+            let xv = _mm512_set1_ps(unsafe { *data.add(base + j * stride + off) });
+            *a = _mm512_fmadd_ps(xv, w, *a);
+        }
+    }
+    acc
+}
+
+/// A vector's lanes.
+#[target_feature(enable = "avx512f")]
+fn lanes(v: __m512) -> [f32; GROUP] {
+    let mut out = [0.0; GROUP];
+    // SAFETY: `out` is 16 f32s, the 64 bytes that an unaligned store writes.
+    unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
+    out
+}
+
+/// `conv_avx2::weight_grad_rows`' sums into `dw` (`outputs x taps`), one group of outputs
+/// at a time, [`TAPS`] taps a block (then one at a time); `bases` holds each pixel's window
+/// start.
+///
+/// # Safety
+/// The CPU has AVX-512F; every tap of every pixel lies inside `x` (`Padded::check`).
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn weight_grad_kernel(
+    outputs: usize,
+    x: &Padded,
+    dy: &[f32],
+    bases: &[usize],
+    dw: &mut [f32],
+) {
+    let taps = x.taps.len();
+    for g in 0..outputs / GROUP {
+        let mut store = |acc: &[__m512], first: usize| {
+            for (t, a) in acc.iter().enumerate() {
+                for (l, value) in lanes(*a).into_iter().enumerate() {
+                    dw[(g * GROUP + l) * taps + first + t] = value;
+                }
+            }
+        };
+        let group = (outputs, g * GROUP);
+        let mut first = 0;
+        while first + TAPS <= taps {
+            // SAFETY: the caller bounds every pixel's every tap.
+            let acc =
+                unsafe { tap_block::<TAPS>(x, &x.taps[first..first + TAPS], dy, group, bases) };
+            store(&acc, first);
+            first += TAPS;
+        }
+        for first in first..taps {
+            // SAFETY: as above.
+            let acc = unsafe { tap_block::<1>(x, &x.taps[first..=first], dy, group, bases) };
+            store(&acc, first);
+        }
+    }
+}
+
+/// The gradients of `T` taps' weights, for the [`GROUP`] outputs from `group.1` of the
+/// `group.0`: over the pixels whose windows start at `bases`, their output gradient (rows of
+/// `dy`) times the tap's input.
+///
+/// # Safety
+/// Every pixel's every tap lies inside `x`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tap_block<const T: usize>(
+    x: &Padded,
+    offsets: &[usize],
+    dy: &[f32],
+    (outputs, first): (usize, usize),
+    bases: &[usize],
+) -> [__m512; T] {
+    let mut acc = [_mm512_setzero_ps(); T];
+    let data = x.data.as_ptr();
+    let offsets: [usize; T] = std::array::from_fn(|t| offsets[t]);
+    for (g, base) in dy.chunks_exact(outputs).zip(bases) {
+        let g = &g[first..first + GROUP];
+        // SAFETY: `g` holds `GROUP` (16) floats.
+        let g = unsafe { _mm512_loadu_ps(g.as_ptr()) };
+        for (a, off) in acc.iter_mut().zip(offsets) {
+            // SAFETY: the caller bounds every pixel's every tap by the data's length.
+            let xv = _mm512_set1_ps(unsafe { *data.add(base + off) });
+            *a = _mm512_fmadd_ps(xv, g, *a);
+        }
+    }
+    acc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::conv_avx2::{self as avx2, Padded, Shape};
+    use super::super::test_values;
+
+    /// The pose net's first three layers' channels and kernels, and one with few inputs.
+    const LAYERS: [(usize, usize, usize); 4] = [(9, 16, 7), (16, 32, 5), (32, 64, 3), (3, 16, 3)];
+
+    /// Whether both kernels run here; if not, says that the test is skipped.
+    fn runs() -> bool {
+        let both = super::available() && avx2::available();
+        if !both {
+            eprintln!("skipped: this CPU lacks AVX-512F or AVX2");
+        }
+        both
+    }
+
+    /// A stride-2 layer's padded input (`inputs x h x w`), shape, and output rows from a third
+    /// of the way down (rows that do not start at the top).
+    fn case(
+        (inputs, outputs, k): (usize, usize, usize),
+        (h, w): (usize, usize),
+    ) -> (Padded, Shape, std::ops::Range<usize>) {
+        let x = test_values(inputs as u32, inputs * h * w);
+        let p = (k - 1) / 2;
+        let (oh, ow) = ((h + 2 * p - k) / 2 + 1, (w + 2 * p - k) / 2 + 1);
+        let s = Shape {
+            outputs,
+            stride: 2,
+            ow,
+        };
+        (Padded::new(&x, inputs, (h, w), k), s, oh / 3..oh)
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|f| f.to_bits()).collect()
+    }
+
+    #[test]
+    fn the_avx512_forward_kernel_equals_the_avx2_one_bit_for_bit() {
+        if !runs() {
+            return;
+        }
+        // Widths whose output rows end in a partial block of pixels.
+        for layer in LAYERS {
+            for hw in [(9, 31), (12, 50), (5, 2)] {
+                let (x, s, rows) = case(layer, hw);
+                let (inputs, outputs, k) = layer;
+                let wt = avx2::grouped(&test_values(7, outputs * inputs * k * k), outputs);
+                let bias = test_values(9, outputs);
+                // `forward_rows` asserts the shapes and bounds that the kernels rely on.
+                let dispatched = avx2::forward_rows(&s, &x, &wt, &bias, rows.clone());
+                let n = outputs * rows.len() * s.ow;
+                let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+                // SAFETY: the CPU has both kernels' features (checked above), and
+                // `forward_rows` checked these rows' taps and the weights.
+                unsafe {
+                    avx2::forward_kernel(&s, &x, &wt, &bias, rows.clone(), &mut a);
+                    super::forward_kernel(&s, &x, &wt, &bias, rows, &mut b);
+                }
+                assert_eq!(b, dispatched);
+                assert_eq!(bits(&a), bits(&b), "{layer:?}, {hw:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_avx512_weight_gradient_kernel_equals_the_avx2_one_bit_for_bit() {
+        if !runs() {
+            return;
+        }
+        // Tap counts that end in a partial block of taps (9 * 49, 16 * 25, 32 * 9, 3 * 9).
+        for layer in LAYERS {
+            for hw in [(9, 31), (5, 2)] {
+                let (x, s, rows) = case(layer, hw);
+                let dy = test_values(11, rows.len() * s.ow * s.outputs);
+                // `weight_grad_rows` asserts the shapes and bounds that the kernels rely on.
+                let dispatched = avx2::weight_grad_rows(&s, &x, &dy, rows.clone());
+                let bases: Vec<usize> = rows
+                    .flat_map(|oy| (0..s.ow).map(move |ox| (oy, ox)))
+                    .map(|(oy, ox)| x.base(&s, oy, ox))
+                    .collect();
+                let n = s.outputs * x.taps.len();
+                let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+                // SAFETY: the CPU has both kernels' features (checked above), and
+                // `weight_grad_rows` checked these rows' taps.
+                unsafe {
+                    avx2::weight_grad_kernel(s.outputs, &x, &dy, &bases, &mut a);
+                    super::weight_grad_kernel(s.outputs, &x, &dy, &bases, &mut b);
+                }
+                assert_eq!(b, dispatched);
+                assert_eq!(bits(&a), bits(&b), "{layer:?}, {hw:?}");
+            }
+        }
+    }
+}

@@ -6,8 +6,8 @@
 //! deep for few outputs, and copying it cost more than the products. The input gradient of
 //! such a layer is direct too where its inputs are 16, 32 or 64 (the second and third
 //! layers'), and `col2im(W^T dy)` otherwise. On the fourth layer (128 outputs) the direct
-//! kernels were slower than im2col + GEMM. Where the CPU has AVX-512F, the direct forward and
-//! weight-gradient kernels run as `conv_avx512`'s, with the same results bit for bit.
+//! kernels were slower than im2col + GEMM. Where the CPU has AVX-512F, the direct kernels run as
+//! `conv_avx512`'s, with the same results bit for bit.
 
 use rayon::prelude::*;
 

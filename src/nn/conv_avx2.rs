@@ -30,7 +30,7 @@ const V: usize = 2;
 /// Output channels a kernel computes at once.
 pub(crate) const GROUP: usize = V * LANES;
 /// Pixels a forward block computes at once (`V * PIXELS` accumulators).
-const PIXELS: usize = 6;
+pub(crate) const PIXELS: usize = 6;
 /// The most outputs (or, for the input gradient, inputs) a layer may have for these kernels:
 /// each group of outputs reads the whole input. At 128 (the pose net's fourth layer) they were
 /// slower than im2col + GEMM.
@@ -413,8 +413,15 @@ pub(crate) fn input_grad_rows(
         "the rows' windows leave the padded image"
     );
     let mut padded = vec![0.0; t.inputs * span_p * pw];
-    // SAFETY: the CPU has AVX2 and FMA (asserted above).
-    unsafe { input_grad_kernel(t, wd, dy, rows.len(), (span_p, pw), &mut padded) };
+    if super::conv_avx512::available() {
+        // SAFETY: the CPU has AVX-512F (checked).
+        unsafe {
+            super::conv_avx512::input_grad_kernel(t, wd, dy, rows.len(), (span_p, pw), &mut padded);
+        }
+    } else {
+        // SAFETY: the CPU has AVX2 and FMA (asserted above).
+        unsafe { input_grad_kernel(t, wd, dy, rows.len(), (span_p, pw), &mut padded) };
+    }
     let first = r0.saturating_sub(p);
     let last = (r0 + span_p - p).min(h);
     let span = last - first;
@@ -433,7 +440,7 @@ pub(crate) fn input_grad_rows(
 /// [`input_grad_rows`]' sums into the padded rows (`span_p x pw` pixels of [`GROUP`]
 /// channels a group), one group of inputs at a time, [`PIXELS`] output pixels a block.
 #[target_feature(enable = "avx2,fma")]
-fn input_grad_kernel(
+pub(crate) fn input_grad_kernel(
     t: &Transposed,
     wd: &[f32],
     dy: &[f32],

@@ -1,23 +1,27 @@
-//! AVX-512 versions of `conv_avx2`'s forward and weight-gradient kernels: a group of 16
-//! output channels is one 512-bit vector, so each tap's weights (or each pixel's output
-//! gradient) are one load and each input value one broadcast fused multiply-add, over blocks
-//! of [`PIXELS`] pixels (or [`TAPS`] taps).
+//! AVX-512 versions of `conv_avx2`'s kernels: a group of 16 channels is one 512-bit vector,
+//! so each tap's weights (or each pixel's output gradient) are one load and each input value
+//! one broadcast fused multiply-add, over blocks of [`PIXELS`] pixels (forward), [`TAPS`] taps
+//! (weight gradient) or the AVX2 kernel's 6 pixels (input gradient).
 //!
-//! Every lane does the AVX2 kernel's fused multiply-adds in the same order (forward: from the
-//! bias, input channel by channel, tap by tap; weight gradient: pixel by pixel), so the
-//! results are the AVX2 kernels' bit for bit (the tests below assert it): a CPU with AVX-512
-//! changes no result of the pose net.
+//! Every lane does the AVX2 kernel's arithmetic in the same order (forward: from the bias,
+//! input channel by channel, tap by tap; weight gradient: pixel by pixel; input gradient:
+//! output by output, then the taps' sums block by block), so the results are the AVX2
+//! kernels' bit for bit (the tests below assert it): a CPU with AVX-512 changes no result of
+//! the pose net. On the Zen 5 machine (`sanerf-bench pose-net --layers`, one thread, medians
+//! of four alternating rounds) the first three layers' forward passes took 0.73x, 0.82x and
+//! 0.88x the AVX2 kernels' time, and their backward passes about 0.90x, 0.83x and 0.88x.
 #![expect(
     unsafe_code,
     reason = "SIMD intrinsics, and unchecked reads of the padded input"
 )]
 
 use std::arch::x86_64::{
-    __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+    __m512, _mm512_add_ps, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
+    _mm512_storeu_ps,
 };
 use std::ops::Range;
 
-use super::conv_avx2::{GROUP, Padded, Shape};
+use super::conv_avx2::{GROUP, PIXELS as GRAD_PIXELS, Padded, Shape, Transposed};
 
 /// Pixels a forward block computes at once (one accumulator each).
 const PIXELS: usize = 12;
@@ -187,6 +191,81 @@ unsafe fn tap_block<const T: usize>(
     acc
 }
 
+/// `conv_avx2::input_grad_rows`' sums into the padded rows (`span_p x pw` pixels of
+/// [`GROUP`] channels a group), one group of inputs at a time, `conv_avx2`'s blocks of output
+/// pixels (then one at a time); `rows` output rows of `dy`. The blocks must be the AVX2
+/// kernel's: neighbouring pixels' windows overlap, and the blocks set the order in which their
+/// taps add to a shared input pixel.
+///
+/// # Safety
+/// The CPU has AVX-512F; the shapes are those `input_grad_rows` asserts.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn input_grad_kernel(
+    t: &Transposed,
+    wd: &[f32],
+    dy: &[f32],
+    rows: usize,
+    (span_p, pw): (usize, usize),
+    padded: &mut [f32],
+) {
+    let (k, s, ow) = (t.kernel, t.stride, t.ow);
+    let n = rows * ow;
+    let per_tap = t.outputs * GROUP;
+    let groups = wd
+        .chunks_exact(k * k * per_tap)
+        .zip(padded.chunks_exact_mut(span_p * pw * GROUP));
+    for (wd, out) in groups {
+        let mut add = |acc: &[__m512], (row, col): (usize, usize)| {
+            for (j, a) in acc.iter().enumerate() {
+                let d = &mut out[(row * pw + col + j * s) * GROUP..][..GROUP];
+                // SAFETY: `d` holds `GROUP` (16) floats, what a load and a store touch.
+                unsafe {
+                    _mm512_storeu_ps(
+                        d.as_mut_ptr(),
+                        _mm512_add_ps(_mm512_loadu_ps(d.as_ptr()), *a),
+                    );
+                };
+            }
+        };
+        for r in 0..rows {
+            let mut ox = 0;
+            while ox < ow {
+                let block = if ox + GRAD_PIXELS <= ow {
+                    GRAD_PIXELS
+                } else {
+                    1
+                };
+                for (tap, w) in wd.chunks_exact(per_tap).enumerate() {
+                    let at = (r * s + tap / k, ox * s + tap % k);
+                    if block == GRAD_PIXELS {
+                        add(&outputs_sum::<GRAD_PIXELS>(w, dy, n, r * ow + ox), at);
+                    } else {
+                        add(&outputs_sum::<1>(w, dy, n, r * ow + ox), at);
+                    }
+                }
+                ox += block;
+            }
+        }
+    }
+}
+
+/// For `P` consecutive output pixels from `at` (of `n` a channel in `dy`), one tap's
+/// `sum over outputs of dy * W` for a group of [`GROUP`] inputs (`w`: per output, the group).
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn outputs_sum<const P: usize>(w: &[f32], dy: &[f32], n: usize, at: usize) -> [__m512; P] {
+    let mut acc = [_mm512_setzero_ps(); P];
+    for (o, w) in w.chunks_exact(GROUP).enumerate() {
+        // SAFETY: each chunk holds `GROUP` (16) floats.
+        let w = unsafe { _mm512_loadu_ps(w.as_ptr()) };
+        let g = &dy[o * n + at..][..P];
+        for (a, g) in acc.iter_mut().zip(g) {
+            *a = _mm512_fmadd_ps(_mm512_set1_ps(*g), w, *a);
+        }
+    }
+    acc
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::conv_avx2::{self as avx2, Padded, Shape};
@@ -221,8 +300,14 @@ mod tests {
         (Padded::new(&x, inputs, (h, w), k), s, oh / 3..oh)
     }
 
-    fn bits(v: &[f32]) -> Vec<u32> {
-        v.iter().map(|f| f.to_bits()).collect()
+    /// Where `a` and `b` first differ in their bits, if anywhere.
+    fn first_difference(a: &[f32], b: &[f32]) -> Option<(usize, f32, f32)> {
+        assert_eq!(a.len(), b.len());
+        let at = a
+            .iter()
+            .zip(b)
+            .position(|(x, y)| x.to_bits() != y.to_bits())?;
+        Some((at, a[at], b[at]))
     }
 
     #[test]
@@ -248,7 +333,7 @@ mod tests {
                     super::forward_kernel(&s, &x, &wt, &bias, rows, &mut b);
                 }
                 assert_eq!(b, dispatched);
-                assert_eq!(bits(&a), bits(&b), "{layer:?}, {hw:?}");
+                assert_eq!(first_difference(&a, &b), None, "{layer:?}, {hw:?}");
             }
         }
     }
@@ -278,7 +363,49 @@ mod tests {
                     super::weight_grad_kernel(s.outputs, &x, &dy, &bases, &mut b);
                 }
                 assert_eq!(b, dispatched);
-                assert_eq!(bits(&a), bits(&b), "{layer:?}, {hw:?}");
+                assert_eq!(first_difference(&a, &b), None, "{layer:?}, {hw:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_avx512_input_gradient_kernel_equals_the_avx2_one_bit_for_bit() {
+        if !runs() {
+            return;
+        }
+        // The pose net's second and third layers, and one with as many outputs as inputs.
+        for (inputs, outputs, k) in [(16, 32, 5), (32, 64, 3), (16, 16, 3)] {
+            for (h, w) in [(9, 31), (12, 50), (5, 2)] {
+                let p = (k - 1) / 2;
+                let (oh, ow) = ((h + 2 * p - k) / 2 + 1, (w + 2 * p - k) / 2 + 1);
+                let t = avx2::Transposed {
+                    inputs,
+                    outputs,
+                    kernel: k,
+                    stride: 2,
+                    hw: (h, w),
+                    ow,
+                };
+                let wd = avx2::by_input(&test_values(7, outputs * inputs * k * k), &t);
+                let rows = oh / 3..oh;
+                let dy = test_values(13, outputs * rows.len() * ow);
+                // `input_grad_rows` asserts the shapes that the kernels rely on (the tests in
+                // `conv` check what it returns against the im2col path).
+                avx2::input_grad_rows(&t, &wd, &dy, rows.clone());
+                let (span_p, pw) = ((rows.len() - 1) * 2 + k, w + 2 * p);
+                let n = inputs * span_p * pw;
+                let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+                // SAFETY: the CPU has both kernels' features (checked above), and
+                // `input_grad_rows` checked these shapes.
+                unsafe {
+                    avx2::input_grad_kernel(&t, &wd, &dy, rows.len(), (span_p, pw), &mut a);
+                    super::input_grad_kernel(&t, &wd, &dy, rows.len(), (span_p, pw), &mut b);
+                }
+                assert_eq!(
+                    first_difference(&a, &b),
+                    None,
+                    "{inputs} -> {outputs}, k {k}, {h} x {w}"
+                );
             }
         }
     }

@@ -4,9 +4,8 @@
 //! - [`layers`]: dense, ReLU, softplus, sigmoid and positional encoding, each with a
 //!   hand-written backward pass checked against finite differences.
 //! - [`conv`]: Conv2d (im2col + GEMM, or direct AVX2 kernels for the layers with 16, 32 or
-//!   64 outputs, `conv_avx2`, whose forward and weight-gradient kernels run as AVX-512,
-//!   `conv_avx512`, bit for bit the same, where the CPU has it) and global average pooling,
-//!   with backward passes.
+//!   64 outputs, `conv_avx2`, which run as AVX-512, `conv_avx512`, bit for bit the same, where
+//!   the CPU has it) and global average pooling, with backward passes.
 //! - [`pose_net`]: the paper code's pose network, forward and backward.
 //! - [`adam`]: Adam with bias correction and exponential learning-rate decay.
 //! - [`hash_grid`]: instant-ngp's multiresolution hash encoding, forward and backward; its

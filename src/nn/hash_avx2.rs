@@ -13,11 +13,12 @@
 
 use std::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_castpd_ps,
-    _mm256_castps_pd, _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_loadu_ps, _mm256_max_ps,
-    _mm256_min_epi32, _mm256_min_ps, _mm256_mul_ps, _mm256_mullo_epi32, _mm256_permute2f128_ps,
-    _mm256_permute4x64_pd, _mm256_set_pd, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps,
-    _mm256_shuffle_ps, _mm256_slli_epi32, _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps,
-    _mm256_unpackhi_ps, _mm256_unpacklo_ps, _mm256_xor_si256,
+    _mm256_castps_pd, _mm256_castsi256_ps, _mm256_cvtepi32_ps, _mm256_cvttps_epi32,
+    _mm256_loadu_ps, _mm256_max_ps, _mm256_min_epi32, _mm256_min_ps, _mm256_mul_ps,
+    _mm256_mullo_epi32, _mm256_permute2f128_ps, _mm256_permute4x64_pd, _mm256_set_epi64x,
+    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps, _mm256_slli_epi32,
+    _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_ps, _mm256_unpackhi_ps, _mm256_unpacklo_ps,
+    _mm256_xor_si256,
 };
 
 use glam::Vec3;
@@ -169,12 +170,13 @@ unsafe fn entries(table: &[f32], off: &[u32; LANES]) -> (__m256, __m256) {
             table
                 .as_ptr()
                 .add(off[lane] as usize)
-                .cast::<f64>()
+                .cast::<i64>()
                 .read_unaligned()
         }
     };
-    let lo = _mm256_castpd_ps(_mm256_set_pd(pair(3), pair(2), pair(1), pair(0)));
-    let hi = _mm256_castpd_ps(_mm256_set_pd(pair(7), pair(6), pair(5), pair(4)));
+    // As integers, so that no step treats the bits as a double.
+    let lo = _mm256_castsi256_ps(_mm256_set_epi64x(pair(3), pair(2), pair(1), pair(0)));
+    let hi = _mm256_castsi256_ps(_mm256_set_epi64x(pair(7), pair(6), pair(5), pair(4)));
     // [a0 b0 a1 b1 | a2 b2 a3 b3] and [a4 b4 a5 b5 | a6 b6 a7 b7] -> [a0 a1 a4 a5 | a2 a3 a6 a7]
     // -> [a0 a1 a2 a3 | a4 a5 a6 a7], and the same for b.
     let order =

@@ -8,7 +8,7 @@
 //! output by output, then the taps' sums block by block), so the results are the AVX2
 //! kernels' bit for bit (the tests below assert it): a CPU with AVX-512 changes no result of
 //! the pose net. On the Zen 5 machine (`sanerf-bench pose-net --layers`, one thread, medians
-//! of four alternating rounds) the first three layers' forward passes took 0.73x, 0.82x and
+//! of four alternating rounds) the first three layers' forward passes took 0.73x, 0.79x and
 //! 0.88x the AVX2 kernels' time, and their backward passes about 0.90x, 0.83x and 0.88x.
 #![expect(
     unsafe_code,

@@ -23,6 +23,8 @@ use std::ops::Range;
 
 use super::conv_avx2::{GROUP, PIXELS as GRAD_PIXELS, Padded, Shape, Transposed};
 
+const _: () = assert!(GROUP == 16, "a group of channels is one 512-bit vector");
+
 /// Pixels a forward block computes at once (one accumulator each).
 const PIXELS: usize = 12;
 /// Taps a weight-gradient block computes at once (one accumulator each).

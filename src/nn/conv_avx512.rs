@@ -29,6 +29,8 @@ const _: () = assert!(GROUP == 16, "a group of channels is one 512-bit vector");
 const PIXELS: usize = 12;
 /// Taps a weight-gradient block computes at once (one accumulator each).
 const TAPS: usize = 12;
+/// Groups of outputs the forward kernel computes at once.
+const GANG: usize = 2;
 
 /// Whether this CPU runs this kernel (AVX-512F; checked once, then cached by `std`).
 pub(crate) fn available() -> bool {
@@ -49,65 +51,108 @@ pub(crate) unsafe fn forward_kernel(
     rows: Range<usize>,
     y: &mut [f32],
 ) {
+    let per_group = x.taps.len() * GROUP;
+    let groups: Vec<(&[f32], &[f32])> = wt
+        .chunks_exact(per_group)
+        .zip(bias.chunks_exact(GROUP))
+        .collect();
+    // Two groups at a time where there are two: each input value's broadcast then feeds two
+    // fused multiply-adds.
+    for (i, gs) in groups.chunks(GANG).enumerate() {
+        let first = i * GANG;
+        // SAFETY: as this function's.
+        unsafe {
+            match gs {
+                [a, b] => gang::<2>(s, x, [*a, *b], rows.clone(), first, y),
+                [a] => gang::<1>(s, x, [*a], rows.clone(), first, y),
+                _ => unreachable!("chunks of at most GANG"),
+            }
+        }
+    }
+}
+
+/// [`forward_kernel`]'s sums for the `G` groups of outputs from group `first`, given as their
+/// grouped weights and biases.
+///
+/// # Safety
+/// As [`forward_kernel`]'s.
+#[target_feature(enable = "avx512f")]
+unsafe fn gang<const G: usize>(
+    s: &Shape,
+    x: &Padded,
+    groups: [(&[f32], &[f32]); G],
+    rows: Range<usize>,
+    first: usize,
+    y: &mut [f32],
+) {
     let n = rows.len() * s.ow;
     let kk = x.per_channel;
-    let groups = wt
-        .chunks_exact(x.taps.len() * GROUP)
-        .zip(bias.chunks_exact(GROUP));
-    for (g, (wt, bias)) in groups.enumerate() {
-        // SAFETY: `bias` holds `GROUP` (16) floats.
-        let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
-        let mut partial = vec![b; s.ow];
-        for (t, oy) in rows.clone().enumerate() {
-            partial.fill(b);
-            for (wt, taps) in wt.chunks_exact(kk * GROUP).zip(x.taps.chunks_exact(kk)) {
-                let mut blocks = partial.chunks_exact_mut(PIXELS);
-                for (i, acc) in blocks.by_ref().enumerate() {
-                    let base = x.base(s, oy, i * PIXELS);
-                    let start = std::array::from_fn(|j| acc[j]);
-                    // SAFETY: the caller checked every tap of these pixels.
-                    let sums = unsafe { pixels::<PIXELS>(x, (wt, taps), start, base, s.stride) };
-                    acc.copy_from_slice(&sums);
-                }
-                let done = s.ow - s.ow % PIXELS;
-                for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
-                    let base = x.base(s, oy, done + j);
-                    // SAFETY: as above.
-                    *acc = unsafe { pixels::<1>(x, (wt, taps), [*acc], base, s.stride)[0] };
-                }
+    // SAFETY: each bias chunk holds `GROUP` (16) floats.
+    let b: [__m512; G] = groups.map(|g| unsafe { _mm512_loadu_ps(g.1.as_ptr()) });
+    let mut partial = vec![b; s.ow];
+    for (t, oy) in rows.enumerate() {
+        partial.fill(b);
+        for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
+            let w = groups.map(|g| &g.0[c * kk * GROUP..(c + 1) * kk * GROUP]);
+            let mut blocks = partial.chunks_exact_mut(PIXELS);
+            for (i, acc) in blocks.by_ref().enumerate() {
+                let base = x.base(s, oy, i * PIXELS);
+                let start = std::array::from_fn(|j| acc[j]);
+                // SAFETY: the caller checked every tap of these pixels.
+                let sums = unsafe {
+                    if s.stride == 2 {
+                        pixels::<PIXELS, G, 2>(x, (w, taps), start, base, 2)
+                    } else {
+                        pixels::<PIXELS, G, 0>(x, (w, taps), start, base, s.stride)
+                    }
+                };
+                acc.copy_from_slice(&sums);
             }
-            for (ox, a) in partial.iter().enumerate() {
-                for (l, value) in lanes(*a).into_iter().enumerate() {
-                    y[(g * GROUP + l) * n + t * s.ow + ox] = value;
+            let done = s.ow - s.ow % PIXELS;
+            for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
+                let base = x.base(s, oy, done + j);
+                // SAFETY: as above.
+                *acc = unsafe { pixels::<1, G, 0>(x, (w, taps), [*acc], base, s.stride)[0] };
+            }
+        }
+        for (ox, a) in partial.iter().enumerate() {
+            for (i, v) in a.iter().enumerate() {
+                for (l, value) in lanes(*v).into_iter().enumerate() {
+                    y[((first + i) * GROUP + l) * n + t * s.ow + ox] = value;
                 }
             }
         }
     }
 }
 
-/// `P` output pixels, `stride` apart from the window at `base`: each tap's weight vector
-/// (`taps.0`, a row of `GROUP` a tap) times each pixel's input at the tap's offset
-/// (`taps.1`), onto `acc`.
+/// `P` output pixels, `stride` apart from the window at `base` (`S` where not 0), for `G`
+/// groups of outputs: each tap's weight vectors (`taps.0`, each a row of `GROUP` a tap) times
+/// each pixel's input at the tap's offset (`taps.1`), onto `acc`.
 ///
 /// # Safety
 /// Every tap of the `P` pixels lies inside `x`.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn pixels<const P: usize>(
+unsafe fn pixels<const P: usize, const G: usize, const S: usize>(
     x: &Padded,
-    (wt, taps): (&[f32], &[usize]),
-    mut acc: [__m512; P],
+    (wt, taps): ([&[f32]; G], &[usize]),
+    mut acc: [[__m512; G]; P],
     base: usize,
     stride: usize,
-) -> [__m512; P] {
+) -> [[__m512; G]; P] {
+    let stride = if S > 0 { S } else { stride };
     let data = x.data.as_ptr();
-    for (w, off) in wt.chunks_exact(GROUP).zip(taps) {
-        // SAFETY: each chunk holds `GROUP` (16) floats.
-        let w = unsafe { _mm512_loadu_ps(w.as_ptr()) };
-        for (j, a) in acc.iter_mut().enumerate() {
+    for (t, off) in taps.iter().enumerate() {
+        // SAFETY: each group's row holds `GROUP` (16) floats a tap.
+        let w: [__m512; G] =
+            std::array::from_fn(|i| unsafe { _mm512_loadu_ps(wt[i].as_ptr().add(t * GROUP)) });
+        for a in acc.iter_mut().enumerate() {
+            let (j, a) = a;
             // SAFETY: the caller bounds every pixel's every tap by the data's length.
             let xv = _mm512_set1_ps(unsafe { *data.add(base + j * stride + off) });
-            *a = _mm512_fmadd_ps(xv, w, *a);
+            for (a, w) in a.iter_mut().zip(&w) {
+                *a = _mm512_fmadd_ps(xv, *w, *a);
+            }
         }
     }
     acc
@@ -274,7 +319,14 @@ mod tests {
     use super::super::test_values;
 
     /// The pose net's first three layers' channels and kernels, and one with few inputs.
-    const LAYERS: [(usize, usize, usize); 4] = [(9, 16, 7), (16, 32, 5), (32, 64, 3), (3, 16, 3)];
+    // 48 outputs: a pair of groups, then one alone.
+    const LAYERS: [(usize, usize, usize); 5] = [
+        (9, 16, 7),
+        (16, 32, 5),
+        (32, 64, 3),
+        (3, 16, 3),
+        (16, 48, 3),
+    ];
 
     /// Whether both kernels run here; if not, says that the test is skipped.
     fn runs() -> bool {

@@ -19,8 +19,14 @@ use super::gemm::{Layout, gemm};
 const TILE_COLUMNS: usize = 2048;
 /// Fewest tiles a layer is split into (where it has as many output rows).
 const MIN_TILES: usize = 4;
+/// Fewest output channels a block of [`Conv2d::forward_gemm`] holds.
+const MIN_BLOCK_OUTPUTS: usize = 16;
 /// Fewest image rows a parallel task of [`Conv2d::by_phase`] copies.
 const ROWS_PER_TASK: usize = 64;
+
+/// Part of a forward pass: its output rows, its output channels, and their values
+/// (`channels x rows * ow`).
+type Part = (std::ops::Range<usize>, std::ops::Range<usize>, Vec<f32>);
 
 /// A 2-D convolution, weights `outputs x (inputs * k * k)` row-major (PyTorch's OIHW).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -203,60 +209,96 @@ impl Conv2d {
 
     fn forward_as(&self, x: &[f32], h: usize, w: usize, direct: bool) -> Vec<f32> {
         let (oh, ow) = self.output_size(h, w);
-        let ckk = self.inputs * self.kernel * self.kernel;
-        let input = self.input(x, h, w, direct);
-        #[cfg(target_arch = "x86_64")]
-        let grouped = direct.then(|| avx2::grouped(&self.weight, self.outputs));
-        let parts: Vec<(std::ops::Range<usize>, Vec<f32>)> = self
-            .tiles(h, w)
-            .into_par_iter()
-            .map(|rows| {
+        let parts = match self.input(x, h, w, direct) {
+            Input::Patches(xs) => self.forward_gemm(&xs, h, w),
+            #[cfg(target_arch = "x86_64")]
+            Input::Padded(padded) => {
+                let wt = avx2::grouped(&self.weight, self.outputs);
+                let shape = self.shape(ow);
+                self.tiles(h, w)
+                    .into_par_iter()
+                    .map(|rows| {
+                        let y = avx2::forward_rows(&shape, &padded, &wt, &self.bias, rows.clone());
+                        (rows, 0..self.outputs, y)
+                    })
+                    .collect()
+            }
+        };
+        let mut y = vec![0.0; self.outputs * oh * ow];
+        y.par_chunks_mut(oh * ow).enumerate().for_each(|(o, y)| {
+            for (rows, outputs, part) in parts.iter().filter(|p| p.1.contains(&o)) {
                 let n = rows.len() * ow;
-                let xs = match &input {
-                    Input::Patches(xs) => xs,
-                    #[cfg(target_arch = "x86_64")]
-                    Input::Padded(padded) => {
-                        let wt = grouped.as_deref().unwrap_or_default();
-                        let y = avx2::forward_rows(
-                            &self.shape(ow),
-                            padded,
-                            wt,
-                            &self.bias,
-                            rows.clone(),
-                        );
-                        return (rows, y);
-                    }
-                };
-                let cols = self.im2col(xs, h, w, rows.clone());
-                let mut y: Vec<f32> = self
-                    .bias
+                let at = rows.start * ow;
+                let from = (o - outputs.start) * n;
+                y[at..at + n].copy_from_slice(&part[from..from + n]);
+            }
+        });
+        y
+    }
+
+    /// How [`Conv2d::forward_gemm`] splits an `oh x ow` output: into how many tiles of rows,
+    /// each split into how many blocks of output channels. At least [`MIN_TILES`] parts where
+    /// the shape allows, rows of at most about [`TILE_COLUMNS`] columns of im2col a tile, and
+    /// of those splits the one that reads the least: each tile reads every weight, and each
+    /// block every patch of its tile.
+    fn gemm_split(&self, oh: usize, ow: usize) -> (usize, usize) {
+        let ckk = self.inputs * self.kernel * self.kernel;
+        let fewest_tiles = oh.div_ceil((TILE_COLUMNS / ow.max(1)).max(1)).max(1);
+        let (weights, patches) = (self.outputs * ckk, ckk * oh * ow);
+        (0..)
+            .map(|e| 1usize << e)
+            .take_while(|b| *b == 1 || b * MIN_BLOCK_OUTPUTS <= self.outputs)
+            .map(|b| (MIN_TILES.div_ceil(b).max(fewest_tiles).min(oh.max(1)), b))
+            .min_by_key(|(t, b)| t * weights + b * patches)
+            .unwrap_or((1, 1))
+    }
+
+    /// The im2col + GEMM forward pass from the [`Conv2d::by_phase`] copy `xs`, in parts. Each
+    /// tile of rows (at most about [`TILE_COLUMNS`] columns of im2col) takes its patches once;
+    /// then blocks of output channels multiply them in parallel, so that a deep layer, whose few rows make
+    /// one tile, still splits between threads and reads its weights (2.4 MB for the pose
+    /// net's 256-channel 3x3 layers) once, where tiles of rows each read all of them. Every
+    /// output is its taps' products summed in order (the GEMM's), whichever part holds it.
+    fn forward_gemm(&self, xs: &[f32], h: usize, w: usize) -> Vec<Part> {
+        let (oh, ow) = self.output_size(h, w);
+        let ckk = self.inputs * self.kernel * self.kernel;
+        let (row_tiles, splits) = self.gemm_split(oh, ow);
+        let r = oh.div_ceil(row_tiles).max(1);
+        let tiles: Vec<_> = (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect();
+        let size = self.outputs.div_ceil(splits);
+        let cols: Vec<Vec<f32>> = tiles
+            .par_iter()
+            .map(|rows| self.im2col(xs, h, w, rows.clone()))
+            .collect();
+        let blocks: Vec<_> = (0..self.outputs)
+            .step_by(size)
+            .map(|a| a..(a + size).min(self.outputs))
+            .collect();
+        let work: Vec<_> = (0..tiles.len())
+            .flat_map(|t| blocks.iter().map(move |b| (t, b.clone())))
+            .collect();
+        work.into_par_iter()
+            .map(|(t, outputs)| {
+                let n = tiles[t].len() * ow;
+                let mut y: Vec<f32> = self.bias[outputs.clone()]
                     .iter()
                     .flat_map(|b| std::iter::repeat_n(*b, n))
                     .collect();
                 gemm(
-                    &self.weight,
+                    &self.weight[outputs.start * ckk..outputs.end * ckk],
                     Layout::Normal,
-                    &cols,
+                    &cols[t],
                     Layout::Normal,
-                    self.outputs,
+                    outputs.len(),
                     ckk,
                     n,
                     1.0,
                     1.0,
                     &mut y,
                 );
-                (rows, y)
+                (tiles[t].clone(), outputs, y)
             })
-            .collect();
-        let mut y = vec![0.0; self.outputs * oh * ow];
-        y.par_chunks_mut(oh * ow).enumerate().for_each(|(o, y)| {
-            for (rows, part) in &parts {
-                let n = rows.len() * ow;
-                let at = rows.start * ow;
-                y[at..at + n].copy_from_slice(&part[o * n..(o + 1) * n]);
-            }
-        });
-        y
+            .collect()
     }
 
     /// Gradients from `dy` (`outputs x oh x ow`): `dW = dy cols^T`, `db = sum dy`,
@@ -591,6 +633,54 @@ mod tests {
 
     /// Asserts that `c`'s forward and backward passes give the same bits in a 1-thread and a
     /// 2-thread pool.
+    #[test]
+    fn a_deep_layer_splits_its_channels_and_keeps_every_sum() {
+        // The shape of the pose net's 256-channel layers, smaller: 3 x 4 outputs, whose
+        // weights outweigh their patches, so the GEMM path splits the channels.
+        let (h, w) = (6, 8);
+        let c = Conv2d {
+            inputs: 32,
+            outputs: 64,
+            kernel: 3,
+            stride: 2,
+            weight: values(8, 64 * 32 * 9),
+            bias: values(9, 64),
+        };
+        let (oh, ow) = c.output_size(h, w);
+        assert_eq!(
+            c.gemm_split(oh, ow),
+            (1, 4),
+            "one tile of rows, four blocks of channels"
+        );
+        let x = values(10, 32 * h * w);
+        let got = c.forward_as(&x, h, w, false);
+        // The same products as one GEMM over every channel.
+        let cols = c.im2col(&c.by_phase(&x, w), h, w, 0..oh);
+        let mut want: Vec<f32> = c
+            .bias
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(*b, oh * ow))
+            .collect();
+        let ckk = 32 * 9;
+        gemm(
+            &c.weight,
+            Layout::Normal,
+            &cols,
+            Layout::Normal,
+            64,
+            ckk,
+            oh * ow,
+            1.0,
+            1.0,
+            &mut want,
+        );
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want), "the blocks change a sum");
+        for (i, (a, b)) in got.iter().zip(&direct(&c, &x, h, w)).enumerate() {
+            assert!((a - b).abs() < 1e-4, "[{i}]: {a} != {b}");
+        }
+    }
+
     fn assert_thread_independent(
         c: &Conv2d,
         x: &[f32],

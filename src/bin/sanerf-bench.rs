@@ -92,7 +92,7 @@ enum Bench {
         /// Threads (rayon).
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// Measured repetitions; the median is reported.
+        /// Measured repetitions, after three warm-up passes; the median is reported.
         #[arg(long, default_value_t = 5)]
         reps: usize,
         /// Input height.
@@ -452,9 +452,13 @@ fn bench_pose_net(
     let x: Vec<f32> = (0..9 * height * width)
         .map(|_| r.unit() * 2.0 - 1.0)
         .collect();
+    // Passes before the timed ones: PyTorch's script runs three before its timed forward
+    // passes (two counting FLOPs, one warm-up); here the first three passes on two threads
+    // ran up to 3x slower while the allocator's per-thread heaps grew.
+    const WARM_UP: usize = 3;
     let mut time = |train: bool, net: &mut PoseNet| {
         let (mut ws, mut cs) = (Vec::new(), Vec::new());
-        for i in 0..=reps {
+        for i in 0..reps + WARM_UP {
             // The input is built outside the timing, as PyTorch's bench builds its tensor.
             let input = x.clone();
             let (t0, c0) = (Instant::now(), cpu_seconds());
@@ -470,7 +474,7 @@ fn bench_pose_net(
                     }
                 }
             });
-            if i > 0 {
+            if i >= WARM_UP {
                 ws.push(t0.elapsed().as_secs_f64());
                 cs.push(cpu_seconds() - c0);
             }

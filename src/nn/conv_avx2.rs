@@ -84,17 +84,32 @@ impl Padded {
     pub(crate) fn new(x: &[f32], channels: usize, (h, w): (usize, usize), k: usize) -> Self {
         let p = (k - 1) / 2;
         let (ph, pw) = (h + 2 * p, w + 2 * p);
-        let mut data = vec![0.0; channels * ph * pw];
-        data.par_chunks_mut(pw)
+        let len = channels * ph * pw;
+        // Each row written once, padding and all: zeroing the buffer first doubled the writes
+        // (7 MB for the pose net's first layer).
+        let mut data: Vec<f32> = Vec::with_capacity(len);
+        data.spare_capacity_mut()[..len]
+            .par_chunks_mut(pw)
             .enumerate()
             .with_min_len(64)
             .for_each(|(r, row)| {
                 let (c, y) = (r / ph, r % ph);
-                if let Some(y) = y.checked_sub(p).filter(|y| *y < h) {
-                    let src = &x[(c * h + y) * w..][..w];
-                    row[p..p + w].copy_from_slice(src);
+                let zero = std::mem::MaybeUninit::new(0.0);
+                match y.checked_sub(p).filter(|y| *y < h) {
+                    Some(y) => {
+                        let src = &x[(c * h + y) * w..][..w];
+                        row[..p].fill(zero);
+                        row[p..p + w]
+                            .iter_mut()
+                            .zip(src)
+                            .for_each(|(d, v)| *d = std::mem::MaybeUninit::new(*v));
+                        row[p + w..].fill(zero);
+                    }
+                    None => row.fill(zero),
                 }
             });
+        // SAFETY: the rows above cover the first `len` elements, each written.
+        unsafe { data.set_len(len) };
         let taps = (0..channels)
             .flat_map(|c| (0..k).flat_map(move |ky| (0..k).map(move |kx| (c, ky, kx))))
             .map(|(c, ky, kx)| c * ph * pw + ky * pw + kx)

@@ -72,7 +72,7 @@ pub(crate) struct Shape {
 /// `pw = w + 2p`, and each tap's offset within it.
 pub(crate) struct Padded {
     pub(crate) data: Vec<f32>,
-    pw: usize,
+    pub(crate) pw: usize,
     /// Taps a channel: `k * k`.
     pub(crate) per_channel: usize,
     /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`.

@@ -72,7 +72,8 @@ pub(crate) unsafe fn forward_kernel(
 }
 
 /// [`forward_kernel`]'s sums for the `G` groups of outputs from group `first`, given as their
-/// grouped weights and biases.
+/// grouped weights and biases. A single group of a stride-2 layer (the pose net's first
+/// layer's 16 outputs) takes its rows two at a time ([`pair`]).
 ///
 /// # Safety
 /// As [`forward_kernel`]'s.
@@ -86,43 +87,184 @@ unsafe fn gang<const G: usize>(
     y: &mut [f32],
 ) {
     let n = rows.len() * s.ow;
-    let kk = x.per_channel;
     // SAFETY: each bias chunk holds `GROUP` (16) floats.
     let b: [__m512; G] = groups.map(|g| unsafe { _mm512_loadu_ps(g.1.as_ptr()) });
-    let mut partial = vec![b; s.ow];
-    for (t, oy) in rows.enumerate() {
+    let (mut partial, mut next) = (vec![b; s.ow], vec![b; s.ow]);
+    let mut t = 0;
+    while t < rows.len() {
+        let oy = rows.start + t;
         partial.fill(b);
-        for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
-            let w = groups.map(|g| &g.0[c * kk * GROUP..(c + 1) * kk * GROUP]);
-            let mut blocks = partial.chunks_exact_mut(PIXELS);
-            for (i, acc) in blocks.by_ref().enumerate() {
-                let base = x.base(s, oy, i * PIXELS);
-                let start = std::array::from_fn(|j| acc[j]);
-                // SAFETY: the caller checked every tap of these pixels.
-                let sums = unsafe {
-                    if s.stride == 2 {
-                        pixels::<PIXELS, G, 2>(x, (w, taps), start, base, 2)
-                    } else {
-                        pixels::<PIXELS, G, 0>(x, (w, taps), start, base, s.stride)
-                    }
-                };
-                acc.copy_from_slice(&sums);
-            }
-            let done = s.ow - s.ow % PIXELS;
-            for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
-                let base = x.base(s, oy, done + j);
-                // SAFETY: as above.
-                *acc = unsafe { pixels::<1, G, 0>(x, (w, taps), [*acc], base, s.stride)[0] };
+        if G == 1 && s.stride == 2 && t + 1 < rows.len() {
+            next.fill(b);
+            // SAFETY: as this function's; both rows are among the checked ones.
+            unsafe { pair(s, x, groups[0].0, oy, (&mut partial, &mut next)) };
+            store(&next, (first, t + 1, s.ow, n), y);
+        } else {
+            // SAFETY: as this function's.
+            unsafe { row(s, x, groups.map(|g| g.0), oy, &mut partial) };
+        }
+        store(&partial, (first, t, s.ow, n), y);
+        t += if G == 1 && s.stride == 2 && t + 1 < rows.len() {
+            2
+        } else {
+            1
+        };
+    }
+}
+
+/// Writes a row's sums (`G` groups a pixel) into `y` (`outputs x n`, the row `t`'s `ow`
+/// pixels from `t * ow`), from group `first`.
+#[target_feature(enable = "avx512f")]
+fn store<const G: usize>(
+    partial: &[[__m512; G]],
+    (first, t, ow, n): (usize, usize, usize, usize),
+    y: &mut [f32],
+) {
+    for (ox, a) in partial.iter().enumerate() {
+        for (i, v) in a.iter().enumerate() {
+            for (l, value) in lanes(*v).into_iter().enumerate() {
+                y[((first + i) * GROUP + l) * n + t * ow + ox] = value;
             }
         }
-        for (ox, a) in partial.iter().enumerate() {
-            for (i, v) in a.iter().enumerate() {
-                for (l, value) in lanes(*v).into_iter().enumerate() {
-                    y[((first + i) * GROUP + l) * n + t * s.ow + ox] = value;
+    }
+}
+
+/// Output row `oy`'s sums onto `partial`, input channel by input channel, [`PIXELS`] pixels
+/// a block.
+///
+/// # Safety
+/// As [`forward_kernel`]'s, for this row.
+#[target_feature(enable = "avx512f")]
+unsafe fn row<const G: usize>(
+    s: &Shape,
+    x: &Padded,
+    weights: [&[f32]; G],
+    oy: usize,
+    partial: &mut [[__m512; G]],
+) {
+    let kk = x.per_channel;
+    for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
+        let w = weights.map(|g| &g[c * kk * GROUP..(c + 1) * kk * GROUP]);
+        let mut blocks = partial.chunks_exact_mut(PIXELS);
+        for (i, acc) in blocks.by_ref().enumerate() {
+            let base = x.base(s, oy, i * PIXELS);
+            let start = std::array::from_fn(|j| acc[j]);
+            // SAFETY: the caller checked every tap of these pixels.
+            let sums = unsafe {
+                if s.stride == 2 {
+                    pixels::<PIXELS, G, 2>(x, (w, taps), start, base, 2)
+                } else {
+                    pixels::<PIXELS, G, 0>(x, (w, taps), start, base, s.stride)
+                }
+            };
+            acc.copy_from_slice(&sums);
+        }
+        let done = s.ow - s.ow % PIXELS;
+        for (j, acc) in blocks.into_remainder().iter_mut().enumerate() {
+            let base = x.base(s, oy, done + j);
+            // SAFETY: as above.
+            *acc = unsafe { pixels::<1, G, 0>(x, (w, taps), [*acc], base, s.stride)[0] };
+        }
+    }
+}
+
+/// Output rows `oy` and `oy + 1` of one group of a stride-2 layer at once, onto `partial`'s
+/// two rows: the second row's tap row `ky` is the first's `ky + 2`, so each input value of the
+/// rows they share feeds both rows' sums, one load for two fused multiply-adds (the first
+/// layer has 16 outputs, one vector, so a row alone spends a load on each). Each sum still
+/// takes its taps in order, input channel, then row, then column.
+///
+/// Only the first of `G` groups a pixel is computed (the caller's `G` is 1).
+///
+/// # Safety
+/// As [`forward_kernel`]'s, for both rows.
+#[target_feature(enable = "avx512f")]
+unsafe fn pair<const G: usize>(
+    s: &Shape,
+    x: &Padded,
+    weights: &[f32],
+    oy: usize,
+    (upper, lower): (&mut [[__m512; G]], &mut [[__m512; G]]),
+) {
+    const { assert!(G >= 1) };
+    let kk = x.per_channel;
+    let k = (1..=kk).find(|k| k * k >= kk).unwrap_or(1);
+    for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
+        let w = &weights[c * kk * GROUP..(c + 1) * kk * GROUP];
+        let mut blocks = upper
+            .chunks_exact_mut(PIXELS)
+            .zip(lower.chunks_exact_mut(PIXELS));
+        for (i, (a, b)) in blocks.by_ref().enumerate() {
+            let base = x.base(s, oy, i * PIXELS) + taps[0];
+            let start = (
+                std::array::from_fn(|j| a[j][0]),
+                std::array::from_fn(|j| b[j][0]),
+            );
+            // SAFETY: the caller checked every tap of these pixels in both rows.
+            let (sa, sb) = unsafe { pixels_pair::<PIXELS>(x, w, k, start, base) };
+            a.iter_mut().zip(sa).for_each(|(a, v)| a[0] = v);
+            b.iter_mut().zip(sb).for_each(|(b, v)| b[0] = v);
+        }
+        let done = s.ow - s.ow % PIXELS;
+        let rest = upper[done..].iter_mut().zip(&mut lower[done..]);
+        for (j, (a, b)) in rest.enumerate() {
+            let base = x.base(s, oy, done + j) + taps[0];
+            // SAFETY: as above.
+            let (sa, sb) = unsafe { pixels_pair::<1>(x, w, k, ([a[0]], [b[0]]), base) };
+            (a[0], b[0]) = (sa[0], sb[0]);
+        }
+    }
+}
+
+/// [`pair`]'s sums for `P` pixels of one input channel (weights `w`, `k x k` taps of `GROUP`),
+/// whose upper row's window starts at `base` in that channel.
+///
+/// # Safety
+/// Every tap of the `P` pixels in both rows lies inside `x`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pixels_pair<const P: usize>(
+    x: &Padded,
+    w: &[f32],
+    k: usize,
+    (mut a, mut b): ([__m512; P], [__m512; P]),
+    base: usize,
+) -> ([__m512; P], [__m512; P]) {
+    let data = x.data.as_ptr();
+    // SAFETY: `w` holds `k * k` taps of `GROUP` floats.
+    let weight =
+        |ky: usize, kx: usize| unsafe { _mm512_loadu_ps(w.as_ptr().add((ky * k + kx) * GROUP)) };
+    // Input row `j` of the window: the upper row's tap row `j`, the lower's `j - 2`.
+    for j in 0..k + 2 {
+        for kx in 0..k {
+            let at = base + j * x.pw + kx;
+            // SAFETY: the caller bounds both rows' taps by the data's length.
+            let input = |p: usize| _mm512_set1_ps(unsafe { *data.add(at + 2 * p) });
+            match (j < k, j >= 2) {
+                (true, false) => {
+                    let wa = weight(j, kx);
+                    for (p, a) in a.iter_mut().enumerate() {
+                        *a = _mm512_fmadd_ps(input(p), wa, *a);
+                    }
+                }
+                (true, true) => {
+                    let (wa, wb) = (weight(j, kx), weight(j - 2, kx));
+                    for (p, (a, b)) in a.iter_mut().zip(b.iter_mut()).enumerate() {
+                        let v = input(p);
+                        *a = _mm512_fmadd_ps(v, wa, *a);
+                        *b = _mm512_fmadd_ps(v, wb, *b);
+                    }
+                }
+                (false, _) => {
+                    let wb = weight(j - 2, kx);
+                    for (p, b) in b.iter_mut().enumerate() {
+                        *b = _mm512_fmadd_ps(input(p), wb, *b);
+                    }
                 }
             }
         }
     }
+    (a, b)
 }
 
 /// `P` output pixels, `stride` apart from the window at `base` (`S` where not 0), for `G`
@@ -369,9 +511,10 @@ mod tests {
         if !runs() {
             return;
         }
-        // Widths whose output rows end in a partial block of pixels.
+        // Widths whose output rows end in a partial block of pixels; even and odd counts
+        // of rows (a single group takes them in pairs).
         for layer in LAYERS {
-            for hw in [(9, 31), (12, 50), (5, 2)] {
+            for hw in [(9, 31), (12, 50), (5, 2), (7, 20)] {
                 let (x, s, rows) = case(layer, hw);
                 let (inputs, outputs, k) = layer;
                 let wt = avx2::grouped(&test_values(7, outputs * inputs * k * k), outputs);

@@ -14,7 +14,7 @@ for r in $(seq "$rounds"); do
     echo "ours hashgrid-fern t$t $($bench train-step --field hashgrid --batch 1024 --threads $t --steps 8 --render --n-coarse 64 --n-fine 32 --proposal --log2-table 17)"
     echo "torch hash t$t $($py "$base/nerf_torch_bench.py" --field hash --batch 1024 --threads $t --steps 3)"
     echo "torch hashc t$t $($py "$base/nerf_torch_bench.py" --field hashc --batch 1024 --threads $t --steps 3)"
-    echo "ours posenet t$t $($bench pose-net --threads $t --reps 3)"
-    echo "torch posenet t$t $($py "$base/posenet_bench.py" --threads $t --reps 3)"
+    echo "ours posenet t$t $($bench pose-net --threads $t --reps 9)"
+    echo "torch posenet t$t $($py "$base/posenet_bench.py" --threads $t --reps 9)"
   done
 done

@@ -7,7 +7,9 @@
 //! such a layer is direct too where its inputs are 16, 32 or 64 (the second and third
 //! layers'), and `col2im(W^T dy)` otherwise. On the fourth layer (128 outputs) the direct
 //! kernels were slower than im2col + GEMM. Where the CPU has AVX-512F, the direct kernels run as
-//! `conv_avx512`'s, with the same results bit for bit.
+//! `conv_avx512`'s, with the same results bit for bit. The GEMM path splits a layer into tiles
+//! of rows and blocks of output channels (`Conv2d::gemm_split`), so that the deep layers,
+//! with few rows and many weights, read their weights once and still split between threads.
 
 use rayon::prelude::*;
 

@@ -1,7 +1,9 @@
 //! AVX-512 versions of `conv_avx2`'s kernels: a group of 16 channels is one 512-bit vector,
 //! so each tap's weights (or each pixel's output gradient) are one load and each input value
 //! one broadcast fused multiply-add, over blocks of [`PIXELS`] pixels (forward), [`TAPS`] taps
-//! (weight gradient) or the AVX2 kernel's 6 pixels (input gradient).
+//! (weight gradient) or the AVX2 kernel's 6 pixels (input gradient). The forward kernel takes
+//! two groups at a time where there are two, and a lone group's output rows two at a time, so
+//! that each broadcast feeds two fused multiply-adds.
 //!
 //! Every lane does the AVX2 kernel's arithmetic in the same order (forward: from the bias,
 //! input channel by channel, tap by tap; weight gradient: pixel by pixel; input gradient:
@@ -9,7 +11,12 @@
 //! kernels' bit for bit (the tests below assert it): a CPU with AVX-512 changes no result of
 //! the pose net. On the Zen 5 machine (`sanerf-bench pose-net --layers`, one thread, medians
 //! of four alternating rounds) the first three layers' forward passes took 0.73x, 0.79x and
-//! 0.88x the AVX2 kernels' time, and their backward passes about 0.90x, 0.83x and 0.88x.
+//! 0.88x the AVX2 kernels' time, and their backward passes about 0.90x, 0.83x and 0.88x; then
+//! (five alternating rounds each) the two groups at a time 0.80x and 0.83x the second and third
+//! layers' forward time, and the pairs of rows 0.85x the first layer's. Tried and not kept: an
+//! input split by column parity, so that 16 neighbouring output pixels are one vector load a
+//! tap (blocks of 4 outputs by 6 vectors): the same time on the first layer, 0.85x on the
+//! third; and two rows of two groups (6 pixels a block): 1.75x slower.
 #![expect(
     unsafe_code,
     reason = "SIMD intrinsics, and unchecked reads of the padded input"

@@ -11,6 +11,17 @@ pub enum Layout {
     Transposed,
 }
 
+impl Layout {
+    /// The row and column strides, in elements, of an operand whose matrix is `rows x cols`
+    /// stored this way.
+    pub(crate) fn strides(self, rows: usize, cols: usize) -> (usize, usize) {
+        match self {
+            Self::Normal => (cols, 1),
+            Self::Transposed => (1, rows),
+        }
+    }
+}
+
 /// `out (m x n) = alpha * op(a) (m x k) * op(b) (k x n) + beta * out`, all row-major and
 /// contiguous; `op` reads an operand as stored or transposed.
 ///
@@ -120,14 +131,11 @@ unsafe fn gemm_into(
         unsafe { super::gemm_avx512::gemm(a, a_layout, b, b_layout, (m, k, n), alpha, beta, out) };
         return;
     }
-    let (rsa, csa) = match a_layout {
-        Layout::Normal => (k as isize, 1),
-        Layout::Transposed => (1, m as isize),
-    };
-    let (rsb, csb) = match b_layout {
-        Layout::Normal => (n as isize, 1),
-        Layout::Transposed => (1, k as isize),
-    };
+    let signed = |(r, c): (usize, usize)| (r as isize, c as isize);
+    let ((rsa, csa), (rsb, csb)) = (
+        signed(a_layout.strides(m, k)),
+        signed(b_layout.strides(k, n)),
+    );
     // SAFETY: the caller gives `a` exactly m*k elements, `b` k*n and `out` m*n. With the
     // strides chosen for each layout, every index gemm forms, i*rs + j*cs for i, j inside the
     // operand's shape, lies in 0..len of its operand. `out` aliases neither input (the

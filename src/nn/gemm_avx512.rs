@@ -48,10 +48,7 @@ pub(crate) unsafe fn gemm(
     beta: f32,
     out: *mut f32,
 ) {
-    let (rsa, csa) = match a_layout {
-        Layout::Normal => (k, 1),
-        Layout::Transposed => (1, m),
-    };
+    let (rsa, csa) = a_layout.strides(m, k);
     // The kernel reads `B` a row of `n` at a time, so a transposed `B` is copied row-major
     // first: `k x n` floats against the product's `m x k x n` multiply-adds (a dense layer's
     // weights, for its input gradient; a convolution tile's im2col columns, for its weight

@@ -101,7 +101,8 @@ unsafe fn gang<const G: usize>(
     while t < rows.len() {
         let oy = rows.start + t;
         partial.fill(b);
-        if G == 1 && s.stride == 2 && t + 1 < rows.len() {
+        let paired = G == 1 && s.stride == 2 && t + 1 < rows.len();
+        if paired {
             next.fill(b);
             // SAFETY: as this function's; both rows are among the checked ones.
             unsafe { pair(s, x, groups[0].0, oy, (&mut partial, &mut next)) };
@@ -111,11 +112,7 @@ unsafe fn gang<const G: usize>(
             unsafe { row(s, x, groups.map(|g| g.0), oy, &mut partial) };
         }
         store(&partial, (first, t, s.ow, n), y);
-        t += if G == 1 && s.stride == 2 && t + 1 < rows.len() {
-            2
-        } else {
-            1
-        };
+        t += if paired { 2 } else { 1 };
     }
 }
 

@@ -257,7 +257,7 @@ impl Conv2d {
 
     /// The im2col + GEMM forward pass from the [`Conv2d::by_phase`] copy `xs`, in parts. Each
     /// tile of rows (at most about [`TILE_COLUMNS`] columns of im2col) takes its patches once;
-    /// then blocks of output channels multiply them in parallel, so that a deep layer, whose few rows make
+    /// then its blocks of output channels multiply them in parallel, so that a deep layer, whose few rows make
     /// one tile, still splits between threads and reads its weights (2.4 MB for the pose
     /// net's 256-channel 3x3 layers) once, where tiles of rows each read all of them. Every
     /// output is its taps' products summed in order (the GEMM's), whichever part holds it.
@@ -267,38 +267,40 @@ impl Conv2d {
         let (row_tiles, splits) = self.gemm_split(oh, ow);
         let r = oh.div_ceil(row_tiles).max(1);
         let tiles: Vec<_> = (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect();
-        let size = self.outputs.div_ceil(splits);
-        let cols: Vec<Vec<f32>> = tiles
-            .par_iter()
-            .map(|rows| self.im2col(xs, h, w, rows.clone()))
-            .collect();
+        let size = self.outputs.div_ceil(splits).max(1);
         let blocks: Vec<_> = (0..self.outputs)
             .step_by(size)
             .map(|a| a..(a + size).min(self.outputs))
             .collect();
-        let work: Vec<_> = (0..tiles.len())
-            .flat_map(|t| blocks.iter().map(move |b| (t, b.clone())))
-            .collect();
-        work.into_par_iter()
-            .map(|(t, outputs)| {
-                let n = tiles[t].len() * ow;
-                let mut y: Vec<f32> = self.bias[outputs.clone()]
-                    .iter()
-                    .flat_map(|b| std::iter::repeat_n(*b, n))
-                    .collect();
-                gemm(
-                    &self.weight[outputs.start * ckk..outputs.end * ckk],
-                    Layout::Normal,
-                    &cols[t],
-                    Layout::Normal,
-                    outputs.len(),
-                    ckk,
-                    n,
-                    1.0,
-                    1.0,
-                    &mut y,
-                );
-                (tiles[t].clone(), outputs, y)
+        // A tile's patches live while its blocks multiply them, so that only the tiles in
+        // flight hold theirs (a first layer on this path has 84 MB of them in all).
+        tiles
+            .into_par_iter()
+            .flat_map(|rows| {
+                let cols = self.im2col(xs, h, w, rows.clone());
+                let n = rows.len() * ow;
+                blocks
+                    .par_iter()
+                    .map(|outputs| {
+                        let mut y: Vec<f32> = self.bias[outputs.clone()]
+                            .iter()
+                            .flat_map(|b| std::iter::repeat_n(*b, n))
+                            .collect();
+                        gemm(
+                            &self.weight[outputs.start * ckk..outputs.end * ckk],
+                            Layout::Normal,
+                            &cols,
+                            Layout::Normal,
+                            outputs.len(),
+                            ckk,
+                            n,
+                            1.0,
+                            1.0,
+                            &mut y,
+                        );
+                        (rows.clone(), outputs.clone(), y)
+                    })
+                    .collect::<Vec<_>>()
             })
             .collect()
     }

@@ -3,7 +3,8 @@
 //! one broadcast fused multiply-add, over blocks of [`PIXELS`] pixels (forward), [`TAPS`] taps
 //! (weight gradient) or the AVX2 kernel's 6 pixels (input gradient). The forward kernel takes
 //! two groups at a time where there are two, and a lone group's output rows two at a time, so
-//! that each broadcast feeds two fused multiply-adds.
+//! that each broadcast feeds two fused multiply-adds; the weight gradient of a lone group takes
+//! a kernel row of taps for two neighbouring pixels at once, to the same end.
 //!
 //! Every lane does the AVX2 kernel's arithmetic in the same order (forward: from the bias,
 //! input channel by channel, tap by tap; weight gradient: pixel by pixel; input gradient:
@@ -13,10 +14,12 @@
 //! of four alternating rounds) the first three layers' forward passes took 0.73x, 0.79x and
 //! 0.88x the AVX2 kernels' time, and their backward passes about 0.90x, 0.83x and 0.88x; then
 //! (five alternating rounds each) the two groups at a time 0.80x and 0.83x the second and third
-//! layers' forward time, and the pairs of rows 0.85x the first layer's. Tried and not kept: an
-//! input split by column parity, so that 16 neighbouring output pixels are one vector load a
-//! tap (blocks of 4 outputs by 6 vectors): the same time on the first layer, 0.85x on the
-//! third; and two rows of two groups (6 pixels a block): 1.75x slower.
+//! layers' forward time, and the pairs of rows 0.85x the first layer's; the weight gradient by
+//! kernel rows 0.84x the first layer's backward time (alternating inside one process).
+//!
+//! Tried and not kept: an input split by column parity, so that 16 neighbouring output pixels
+//! are one vector load a tap (blocks of 4 outputs by 6 vectors): the same time on the first
+//! layer, 0.85x on the third; and two rows of two groups (6 pixels a block): 1.75x slower.
 #![expect(
     unsafe_code,
     reason = "SIMD intrinsics, and unchecked reads of the padded input"
@@ -328,6 +331,18 @@ pub(crate) unsafe fn weight_grad_kernel(
     dw: &mut [f32],
 ) {
     let taps = x.taps.len();
+    if outputs == GROUP {
+        let done = match x.per_channel {
+            // SAFETY: as this function's.
+            49 => unsafe { by_kernel_row::<7>(x, dy, bases, dw) },
+            25 => unsafe { by_kernel_row::<5>(x, dy, bases, dw) },
+            9 => unsafe { by_kernel_row::<3>(x, dy, bases, dw) },
+            _ => false,
+        };
+        if done {
+            return;
+        }
+    }
     for g in 0..outputs / GROUP {
         let mut store = |acc: &[__m512], first: usize| {
             for (t, a) in acc.iter().enumerate() {
@@ -351,6 +366,71 @@ pub(crate) unsafe fn weight_grad_kernel(
             store(&acc, first);
         }
     }
+}
+
+/// [`weight_grad_kernel`] for a layer of one group of outputs (the pose net's first layer's
+/// 16) and `K x K` taps, one kernel row `(c, ky)` at a time: its `K` taps' inputs for two
+/// neighbouring pixels of an output row (stride 2, windows 2 apart) are `K + 2` neighbouring
+/// floats, so each broadcast feeds up to two fused multiply-adds, where a block of taps spent
+/// one load on each. Each tap's sum still runs pixel by pixel in order. False, with nothing
+/// written, where the taps are not `K` neighbouring floats a kernel row.
+///
+/// # Safety
+/// As [`weight_grad_kernel`]'s.
+#[target_feature(enable = "avx512f")]
+unsafe fn by_kernel_row<const K: usize>(
+    x: &Padded,
+    dy: &[f32],
+    bases: &[usize],
+    dw: &mut [f32],
+) -> bool {
+    let taps = x.taps.len();
+    let contiguous = x
+        .taps
+        .chunks_exact(K)
+        .all(|row| row.iter().enumerate().all(|(kx, off)| *off == row[0] + kx));
+    if !contiguous || dy.len() != bases.len() * GROUP {
+        return false;
+    }
+    let data = x.data.as_ptr();
+    for (r, row) in x.taps.chunks_exact(K).enumerate() {
+        let mut acc = [_mm512_setzero_ps(); K];
+        let mut p = 0;
+        while p < bases.len() {
+            let at = bases[p] + row[0];
+            // SAFETY: `dy` holds `GROUP` (16) floats a pixel (checked above).
+            let g0 = unsafe { _mm512_loadu_ps(dy.as_ptr().add(p * GROUP)) };
+            // SAFETY: the caller bounds every pixel's every tap by the data's length.
+            let input = |i: usize| _mm512_set1_ps(unsafe { *data.add(at + i) });
+            if p + 1 < bases.len() && bases[p + 1] == bases[p] + 2 {
+                // SAFETY: as above, for the next pixel.
+                let g1 = unsafe { _mm512_loadu_ps(dy.as_ptr().add((p + 1) * GROUP)) };
+                // Input `i` is tap `i` of pixel `p` and tap `i - 2` of pixel `p + 1`; each
+                // tap takes pixel `p` first.
+                for i in 0..K + 2 {
+                    let xv = input(i);
+                    if i < K {
+                        acc[i] = _mm512_fmadd_ps(xv, g0, acc[i]);
+                    }
+                    if i >= 2 {
+                        acc[i - 2] = _mm512_fmadd_ps(xv, g1, acc[i - 2]);
+                    }
+                }
+                p += 2;
+            } else {
+                for (i, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(input(i), g0, *a);
+                }
+                p += 1;
+            }
+        }
+        for (kx, a) in acc.iter().enumerate() {
+            for (l, value) in lanes(*a).into_iter().enumerate() {
+                dw[l * taps + r * K + kx] = value;
+            }
+        }
+    }
+    true
 }
 
 /// The gradients of `T` taps' weights, for the [`GROUP`] outputs from `group.1` of the

@@ -259,8 +259,10 @@ impl Conv2d {
     /// tile of rows (at most about [`TILE_COLUMNS`] columns of im2col) takes its patches once;
     /// then its blocks of output channels multiply them in parallel, so that a deep layer, whose few rows make
     /// one tile, still splits between threads and reads its weights (2.4 MB for the pose
-    /// net's 256-channel 3x3 layers) once, where tiles of rows each read all of them. Every
-    /// output is its taps' products summed in order (the GEMM's), whichever part holds it.
+    /// net's 256-channel 3x3 layers) once, where tiles of rows each read all of them. Our
+    /// AVX-512 GEMM sums every output's products in order whatever the part's shape (a test
+    /// asserts the bits); `gemm`'s kernels, elsewhere, may round by shape, still the same for
+    /// any thread count since the parts depend on the layer's shape alone.
     fn forward_gemm(&self, xs: &[f32], h: usize, w: usize) -> Vec<Part> {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;

@@ -66,6 +66,16 @@ enum Input<'a> {
     Padded(avx2::Padded),
 }
 
+/// `0..len` in consecutive spans of `size` (at least 1), the last one shorter where `size`
+/// does not divide `len`.
+fn spans(len: usize, size: usize) -> Vec<std::ops::Range<usize>> {
+    let size = size.max(1);
+    (0..len)
+        .step_by(size)
+        .map(|a| a..(a + size).min(len))
+        .collect()
+}
+
 impl Conv2d {
     fn padding(&self) -> usize {
         (self.kernel - 1) / 2
@@ -200,7 +210,7 @@ impl Conv2d {
         let r = (TILE_COLUMNS / ow.max(1))
             .min(oh.div_ceil(MIN_TILES))
             .max(1);
-        (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect()
+        spans(oh, r)
     }
 
     /// The convolution of the `inputs x h x w` image `x`: `outputs x oh x ow`. Tiles of
@@ -257,23 +267,18 @@ impl Conv2d {
 
     /// The im2col + GEMM forward pass from the [`Conv2d::by_phase`] copy `xs`, in parts. Each
     /// tile of rows (at most about [`TILE_COLUMNS`] columns of im2col) takes its patches once;
-    /// then its blocks of output channels multiply them in parallel, so that a deep layer, whose few rows make
-    /// one tile, still splits between threads and reads its weights (2.4 MB for the pose
-    /// net's 256-channel 3x3 layers) once, where tiles of rows each read all of them. Our
-    /// AVX-512 GEMM sums every output's products in order whatever the part's shape (a test
-    /// asserts the bits); `gemm`'s kernels, elsewhere, may round by shape, still the same for
-    /// any thread count since the parts depend on the layer's shape alone.
+    /// then its blocks of output channels multiply them in parallel, so that a deep layer,
+    /// whose few rows make one tile, still splits between threads and reads its weights (2.4
+    /// MB for the pose net's 256-channel 3x3 layers) once, where tiles of rows each read all
+    /// of them. Our AVX-512 GEMM sums every output's products in order whatever the part's
+    /// shape (a test asserts the bits); `gemm`'s kernels, elsewhere, may round by shape, still
+    /// the same for any thread count since the parts depend on the layer's shape alone.
     fn forward_gemm(&self, xs: &[f32], h: usize, w: usize) -> Vec<Part> {
         let (oh, ow) = self.output_size(h, w);
         let ckk = self.inputs * self.kernel * self.kernel;
         let (row_tiles, splits) = self.gemm_split(oh, ow);
-        let r = oh.div_ceil(row_tiles).max(1);
-        let tiles: Vec<_> = (0..oh).step_by(r).map(|a| a..(a + r).min(oh)).collect();
-        let size = self.outputs.div_ceil(splits).max(1);
-        let blocks: Vec<_> = (0..self.outputs)
-            .step_by(size)
-            .map(|a| a..(a + size).min(self.outputs))
-            .collect();
+        let tiles = spans(oh, oh.div_ceil(row_tiles));
+        let blocks = spans(self.outputs, self.outputs.div_ceil(splits));
         // A tile's patches live while its blocks multiply them, so that only the tiles in
         // flight hold theirs (a first layer on this path has 84 MB of them in all).
         tiles

@@ -73,9 +73,10 @@ pub(crate) struct Shape {
 pub(crate) struct Padded {
     pub(crate) data: Vec<f32>,
     pub(crate) pw: usize,
-    /// Taps a channel: `k * k`.
-    pub(crate) per_channel: usize,
-    /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`.
+    /// The kernel's side `k`: `k * k` taps a channel.
+    pub(crate) kernel: usize,
+    /// Per tap `(c, ky, kx)`, in the weights' order, `c * ph * pw + ky * pw + kx`: a kernel
+    /// row's `k` taps are `k` neighbouring floats.
     pub(crate) taps: Vec<usize>,
 }
 
@@ -117,9 +118,14 @@ impl Padded {
         Self {
             data,
             pw,
-            per_channel: k * k,
+            kernel: k,
             taps,
         }
+    }
+
+    /// Taps a channel.
+    pub(crate) fn per_channel(&self) -> usize {
+        self.kernel * self.kernel
     }
 
     /// Where output pixel `(oy, ox)`'s window starts.
@@ -192,7 +198,7 @@ pub(crate) fn forward_kernel(
     y: &mut [f32],
 ) {
     let n = rows.len() * s.ow;
-    let kk = x.per_channel;
+    let kk = x.per_channel();
     let groups = wt
         .chunks_exact(x.taps.len() * GROUP)
         .zip(bias.chunks_exact(GROUP));

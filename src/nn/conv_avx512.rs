@@ -67,13 +67,15 @@ pub(crate) unsafe fn forward_kernel(
         .zip(bias.chunks_exact(GROUP))
         .collect();
     // Two groups at a time where there are two: each input value's broadcast then feeds two
-    // fused multiply-adds.
+    // fused multiply-adds. A single group of a stride-2 layer (the pose net's first layer's 16
+    // outputs) takes its rows two at a time instead.
     for (i, gs) in groups.chunks(GANG).enumerate() {
         let first = i * GANG;
         // SAFETY: as this function's.
         unsafe {
             match gs {
                 [a, b] => gang::<2>(s, x, [*a, *b], rows.clone(), first, y),
+                [a] if s.stride == 2 => paired(s, x, *a, rows.clone(), first, y),
                 [a] => gang::<1>(s, x, [*a], rows.clone(), first, y),
                 _ => unreachable!("chunks of at most GANG"),
             }
@@ -82,8 +84,7 @@ pub(crate) unsafe fn forward_kernel(
 }
 
 /// [`forward_kernel`]'s sums for the `G` groups of outputs from group `first`, given as their
-/// grouped weights and biases. A single group of a stride-2 layer (the pose net's first
-/// layer's 16 outputs) takes its rows two at a time ([`pair`]).
+/// grouped weights and biases, row by row.
 ///
 /// # Safety
 /// As [`forward_kernel`]'s.
@@ -99,23 +100,46 @@ unsafe fn gang<const G: usize>(
     let n = rows.len() * s.ow;
     // SAFETY: each bias chunk holds `GROUP` (16) floats.
     let b: [__m512; G] = groups.map(|g| unsafe { _mm512_loadu_ps(g.1.as_ptr()) });
-    let (mut partial, mut next) = (vec![b; s.ow], vec![b; s.ow]);
-    let mut t = 0;
-    while t < rows.len() {
-        let oy = rows.start + t;
+    let mut partial = vec![b; s.ow];
+    for (t, oy) in rows.enumerate() {
         partial.fill(b);
-        let paired = G == 1 && s.stride == 2 && t + 1 < rows.len();
-        if paired {
-            next.fill(b);
+        // SAFETY: as this function's.
+        unsafe { row(s, x, groups.map(|g| g.0), oy, &mut partial) };
+        store(&partial, (first, t, s.ow, n), y);
+    }
+}
+
+/// [`gang`] for the one group `(weights, bias)` of a stride-2 layer, its rows two at a time
+/// ([`pair`]), a last odd row alone.
+///
+/// # Safety
+/// As [`forward_kernel`]'s.
+#[target_feature(enable = "avx512f")]
+unsafe fn paired(
+    s: &Shape,
+    x: &Padded,
+    (weights, bias): (&[f32], &[f32]),
+    rows: Range<usize>,
+    first: usize,
+    y: &mut [f32],
+) {
+    let n = rows.len() * s.ow;
+    // SAFETY: the bias chunk holds `GROUP` (16) floats.
+    let b = [unsafe { _mm512_loadu_ps(bias.as_ptr()) }];
+    let (mut upper, mut lower) = (vec![b; s.ow], vec![b; s.ow]);
+    for t in (0..rows.len()).step_by(2) {
+        upper.fill(b);
+        let oy = rows.start + t;
+        if t + 1 < rows.len() {
+            lower.fill(b);
             // SAFETY: as this function's; both rows are among the checked ones.
-            unsafe { pair(s, x, groups[0].0, oy, (&mut partial, &mut next)) };
-            store(&next, (first, t + 1, s.ow, n), y);
+            unsafe { pair(s, x, weights, oy, (&mut upper, &mut lower)) };
+            store(&lower, (first, t + 1, s.ow, n), y);
         } else {
             // SAFETY: as this function's.
-            unsafe { row(s, x, groups.map(|g| g.0), oy, &mut partial) };
+            unsafe { row(s, x, [weights], oy, &mut upper) };
         }
-        store(&partial, (first, t, s.ow, n), y);
-        t += if paired { 2 } else { 1 };
+        store(&upper, (first, t, s.ow, n), y);
     }
 }
 
@@ -149,7 +173,7 @@ unsafe fn row<const G: usize>(
     oy: usize,
     partial: &mut [[__m512; G]],
 ) {
-    let kk = x.per_channel;
+    let kk = x.per_channel();
     for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
         let w = weights.map(|g| &g[c * kk * GROUP..(c + 1) * kk * GROUP]);
         let mut blocks = partial.chunks_exact_mut(PIXELS);
@@ -175,27 +199,23 @@ unsafe fn row<const G: usize>(
     }
 }
 
-/// Output rows `oy` and `oy + 1` of one group of a stride-2 layer at once, onto `partial`'s
-/// two rows: the second row's tap row `ky` is the first's `ky + 2`, so each input value of the
+/// Output rows `oy` and `oy + 1` of one group of a stride-2 layer at once, onto `upper` and
+/// `lower`: the lower row's tap row `ky` is the upper's `ky + 2`, so each input value of the
 /// rows they share feeds both rows' sums, one load for two fused multiply-adds (the first
 /// layer has 16 outputs, one vector, so a row alone spends a load on each). Each sum still
 /// takes its taps in order, input channel, then row, then column.
 ///
-/// Only the first of `G` groups a pixel is computed (the caller's `G` is 1).
-///
 /// # Safety
 /// As [`forward_kernel`]'s, for both rows.
 #[target_feature(enable = "avx512f")]
-unsafe fn pair<const G: usize>(
+unsafe fn pair(
     s: &Shape,
     x: &Padded,
     weights: &[f32],
     oy: usize,
-    (upper, lower): (&mut [[__m512; G]], &mut [[__m512; G]]),
+    (upper, lower): (&mut [[__m512; 1]], &mut [[__m512; 1]]),
 ) {
-    const { assert!(G >= 1) };
-    let kk = x.per_channel;
-    let k = (1..=kk).find(|k| k * k >= kk).unwrap_or(1);
+    let (k, kk) = (x.kernel, x.per_channel());
     for (c, taps) in x.taps.chunks_exact(kk).enumerate() {
         let w = &weights[c * kk * GROUP..(c + 1) * kk * GROUP];
         let mut blocks = upper
@@ -321,7 +341,8 @@ fn lanes(v: __m512) -> [f32; GROUP] {
 /// start.
 ///
 /// # Safety
-/// The CPU has AVX-512F; every tap of every pixel lies inside `x` (`Padded::check`).
+/// The CPU has AVX-512F; every tap of every pixel lies inside `x` (`Padded::check`), and `dy`
+/// holds `outputs` floats for each of `bases`.
 #[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn weight_grad_kernel(
     outputs: usize,
@@ -332,15 +353,12 @@ pub(crate) unsafe fn weight_grad_kernel(
 ) {
     let taps = x.taps.len();
     if outputs == GROUP {
-        let done = match x.per_channel {
-            // SAFETY: as this function's.
-            49 => unsafe { by_kernel_row::<7>(x, dy, bases, dw) },
-            25 => unsafe { by_kernel_row::<5>(x, dy, bases, dw) },
-            9 => unsafe { by_kernel_row::<3>(x, dy, bases, dw) },
-            _ => false,
-        };
-        if done {
-            return;
+        // SAFETY: as this function's.
+        match x.kernel {
+            7 => return unsafe { by_kernel_row::<7>(x, dy, bases, dw) },
+            5 => return unsafe { by_kernel_row::<5>(x, dy, bases, dw) },
+            3 => return unsafe { by_kernel_row::<3>(x, dy, bases, dw) },
+            _ => {}
         }
     }
     for g in 0..outputs / GROUP {
@@ -371,34 +389,22 @@ pub(crate) unsafe fn weight_grad_kernel(
 /// [`weight_grad_kernel`] for a layer of one group of outputs (the pose net's first layer's
 /// 16) and `K x K` taps, one kernel row `(c, ky)` at a time: its `K` taps' inputs for two
 /// neighbouring pixels of an output row (stride 2, windows 2 apart) are `K + 2` neighbouring
-/// floats, so each broadcast feeds up to two fused multiply-adds, where a block of taps spent
-/// one load on each. Each tap's sum still runs pixel by pixel in order. False, with nothing
-/// written, where the taps are not `K` neighbouring floats a kernel row.
+/// floats (`Padded::taps`), so each broadcast feeds up to two fused multiply-adds, where a
+/// block of taps spent one load on each. Each tap's sum still runs pixel by pixel in order.
 ///
 /// # Safety
-/// As [`weight_grad_kernel`]'s.
+/// As [`weight_grad_kernel`]'s, and `K` is `x`'s kernel.
 #[target_feature(enable = "avx512f")]
-unsafe fn by_kernel_row<const K: usize>(
-    x: &Padded,
-    dy: &[f32],
-    bases: &[usize],
-    dw: &mut [f32],
-) -> bool {
+unsafe fn by_kernel_row<const K: usize>(x: &Padded, dy: &[f32], bases: &[usize], dw: &mut [f32]) {
+    debug_assert_eq!(x.kernel, K, "the kernel's side");
     let taps = x.taps.len();
-    let contiguous = x
-        .taps
-        .chunks_exact(K)
-        .all(|row| row.iter().enumerate().all(|(kx, off)| *off == row[0] + kx));
-    if !contiguous || dy.len() != bases.len() * GROUP {
-        return false;
-    }
     let data = x.data.as_ptr();
     for (r, row) in x.taps.chunks_exact(K).enumerate() {
         let mut acc = [_mm512_setzero_ps(); K];
         let mut p = 0;
         while p < bases.len() {
             let at = bases[p] + row[0];
-            // SAFETY: `dy` holds `GROUP` (16) floats a pixel (checked above).
+            // SAFETY: `dy` holds `GROUP` (16) floats a pixel (this function's contract).
             let g0 = unsafe { _mm512_loadu_ps(dy.as_ptr().add(p * GROUP)) };
             // SAFETY: the caller bounds every pixel's every tap by the data's length.
             let input = |i: usize| _mm512_set1_ps(unsafe { *data.add(at + i) });
@@ -430,7 +436,6 @@ unsafe fn by_kernel_row<const K: usize>(
             }
         }
     }
-    true
 }
 
 /// The gradients of `T` taps' weights, for the [`GROUP`] outputs from `group.1` of the

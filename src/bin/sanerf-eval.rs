@@ -18,7 +18,7 @@ use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
 use sanerf::train::eval::render_view;
 use sanerf::train::refine::{RefineConfig, refine_pose};
-use sanerf::train::register::poses_with_registration;
+use sanerf::train::register::{poses_with_registration, register_unposed};
 
 /// Evaluates a run against reference poses.
 ///
@@ -53,6 +53,11 @@ struct Args {
     /// Learning rate of the refinement (translation and Euler angles).
     #[arg(long, default_value_t = 1e-3)]
     refine_lr: f32,
+    /// Also register the test views by PnP against the field, as a run with per-frame poses
+    /// does (`train::register`), in place of the pose net's predictions, and report those poses
+    /// in a row of their own (a pose-net run only; per-frame runs register them anyway).
+    #[arg(long)]
+    register: bool,
     /// Skip rendering the test views (pose errors only).
     #[arg(long)]
     no_render: bool,
@@ -279,21 +284,27 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
         if args.no_render || test.is_empty() {
             return (None, None);
         }
-        let (mut p, mut q) = (0.0, 0.0);
+        let (mut p, mut q, mut n) = (0.0, 0.0, 0usize);
         let bar = progress_bar("render", Some(test.len() as u64));
         for &k in &test {
-            let Some(pose) = poses[k] else { continue };
+            let Some(pose) = poses[k] else {
+                log::warn!("test view {k} has no pose in this row; its PSNR and SSIM leave it out");
+                continue;
+            };
             let img = &s.images[k];
             let rgb = render_view(field, &s.cameras[k], &pose, &s.space, sampling);
             let pred = ImageF::from_rgb(img.width, img.height, &rgb);
             let truth = ImageF::from_rgb(img.width, img.height, &img.rgb);
             p += psnr(&pred.data, &truth.data);
             q += ssim(&pred, &truth);
+            n += 1;
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let n = test.len() as f64;
-        (Some(p / n), Some(q / n))
+        if n == 0 {
+            return (None, None);
+        }
+        (Some(p / n as f64), Some(q / n as f64))
     };
     let trained = if run.state.frame_poses.is_some() {
         "per-frame (test views by PnP)"
@@ -335,6 +346,27 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             &s.is_test,
         );
         (row.test_psnr, row.test_ssim) = render_metrics(&refined);
+        rows.push(row);
+    }
+    if args.register && run.state.frame_poses.is_none() {
+        let mut registered: Vec<Option<Affine3A>> = poses
+            .iter()
+            .zip(&s.is_test)
+            .map(|(p, test)| if *test { None } else { *p })
+            .collect();
+        for (frame, result) in register_unposed(field, s, sampling, &mut registered) {
+            if let Err(e) = result {
+                log::warn!("camera {frame}: not registered: {e}");
+            }
+        }
+        let (mut row, _) = pose_row(
+            "pose net (test views by PnP)",
+            &registered,
+            &refs,
+            s.reference,
+            &s.is_test,
+        );
+        (row.test_psnr, row.test_ssim) = render_metrics(&registered);
         rows.push(row);
     }
     let per_camera = (0..s.images.len())

@@ -1,7 +1,7 @@
 //! `sanerf-eval` (issue #6): it reads a run and a reference in any supported format, its
 //! pose errors are those of the run's own exports (zero against itself), and test-time
-//! refinement leaves the run folder, the field included, untouched; `--register` moves no
-//! training pose.
+//! refinement leaves the run folder, the field included, untouched; `--register` and
+//! `--mean-triplets` move no training pose.
 #![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]
 
 mod common;
@@ -74,14 +74,16 @@ fn eval_against_exports_and_refinement_leave_the_run_untouched() {
     );
     assert!(load_run(&rd).unwrap().state.coarse == field_before);
 
-    // Test views by PnP: a row of their own, the training cameras' errors those of the
-    // first row (the registration moves no training pose).
-    let rep = eval_report(&[r, "--register", "--no-render"]);
+    // Test views by PnP, and by the mean over their triplets: a row each, the training
+    // cameras' errors those of the first row (neither moves a training pose).
+    let rep = eval_report(&[r, "--register", "--mean-triplets", "--no-render"]);
     let rows = rep["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 2);
+    assert_eq!(rows.len(), 3);
     assert_eq!(rows[1]["poses"], "pose net (test views by PnP)");
+    assert_eq!(rows[2]["poses"], "pose net (test views, mean)");
     for key in ["ate_rmse", "rot_err_mean_deg", "rpe_t_rmse"] {
         assert_eq!(rows[0][key], rows[1][key], "{key}");
+        assert_eq!(rows[0][key], rows[2][key], "{key}");
     }
 
     // A table by default; a bad reference is one clear error.

@@ -19,6 +19,7 @@ use sanerf::stages::ingest::ReferencePoses;
 use sanerf::train::eval::render_view;
 use sanerf::train::refine::{RefineConfig, refine_pose};
 use sanerf::train::register::{poses_with_registration, register_unposed};
+use sanerf::train::state::mean_prediction;
 
 /// Evaluates a run against reference poses.
 ///
@@ -58,6 +59,11 @@ struct Args {
     /// in a row of their own (a pose-net run only; per-frame runs register them anyway).
     #[arg(long)]
     register: bool,
+    /// Also predict each test view's pose as the mean of the pose net's predictions from every
+    /// triplet that holds it (`train::state::mean_prediction`; ours), where the first row takes
+    /// one triplet's, and report those poses in a row of their own (a pose-net run only).
+    #[arg(long)]
+    mean_triplets: bool,
     /// Skip rendering the test views (pose errors only).
     #[arg(long)]
     no_render: bool,
@@ -367,6 +373,24 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             &s.is_test,
         );
         (row.test_psnr, row.test_ssim) = render_metrics(&registered);
+        rows.push(row);
+    }
+    if args.mean_triplets && run.state.frame_poses.is_none() {
+        let mut mean = poses.clone();
+        for &k in &test {
+            mean[k] = mean_prediction(&run.state, s, k, &poses).map(|(p, n)| {
+                log::info!("test view {k}: the mean of {n} predictions");
+                p
+            });
+        }
+        let (mut row, _) = pose_row(
+            "pose net (test views, mean)",
+            &mean,
+            &refs,
+            s.reference,
+            &s.is_test,
+        );
+        (row.test_psnr, row.test_ssim) = render_metrics(&mean);
         rows.push(row);
     }
     let per_camera = (0..s.images.len())

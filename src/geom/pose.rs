@@ -55,6 +55,25 @@ impl Pose6 {
     }
 }
 
+/// The mean of rigid poses: the mean translation, and the normalised sum of the rotations'
+/// quaternions, each signed to agree with the first (the chordal L2 mean, for rotations that lie
+/// close together). `None` for no poses.
+pub fn mean_pose(poses: &[Affine3A]) -> Option<Affine3A> {
+    let first = glam::Quat::from_mat3a(&poses.first()?.matrix3);
+    let (mut q, mut t) = (glam::Vec4::ZERO, Vec3::ZERO);
+    for p in poses {
+        let r = glam::Quat::from_mat3a(&p.matrix3);
+        let r = if r.dot(first) < 0.0 { -r } else { r };
+        q += glam::Vec4::from(r);
+        t += Vec3::from(p.translation);
+    }
+    let q = glam::Quat::from_vec4(q).normalize();
+    Some(Affine3A::from_rotation_translation(
+        q,
+        t / poses.len() as f32,
+    ))
+}
+
 /// `world_from_anchor ∘ anchor_from_camera(rel)`; the anchor is a constant (gradient cut).
 pub fn compose(world_from_anchor: &Affine3A, rel: Pose6) -> Affine3A {
     *world_from_anchor * rel.affine()
@@ -89,6 +108,31 @@ pub fn rays_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Rotations symmetric about one, a quaternion's sign flipped among them: the mean is that
+    /// rotation and the centroid of the translations.
+    #[test]
+    fn the_mean_pose_of_a_symmetric_spread_is_its_centre() {
+        let centre = glam::Quat::from_euler(glam::EulerRot::XYZ, 0.3, -0.2, 0.1);
+        let poses: Vec<Affine3A> = [(0.05, Vec3::X), (-0.05, Vec3::Y), (0.04, Vec3::Z)]
+            .into_iter()
+            .flat_map(|(angle, axis)| {
+                let spin = glam::Quat::from_axis_angle(axis, angle);
+                [spin, spin.inverse()].map(|s| centre * s)
+            })
+            .enumerate()
+            .map(|(i, r)| {
+                let r = if i == 2 { -r } else { r };
+                Affine3A::from_rotation_translation(r, Vec3::new(i as f32, 1.0, -2.0 * i as f32))
+            })
+            .collect();
+        let mean = mean_pose(&poses).unwrap();
+        let angle = glam::Quat::from_mat3a(&mean.matrix3).angle_between(centre);
+        assert!(angle < 1e-3, "{angle} rad from the centre");
+        let t = Vec3::from(mean.translation);
+        assert!((t - Vec3::new(2.5, 1.0, -5.0)).length() < 1e-5, "{t}");
+        assert!(mean_pose(&[]).is_none());
+    }
 
     /// `from_affine` inverts `affine` (the Euler convention `R = Rx Ry Rz` is glam's XYZ).
     #[test]

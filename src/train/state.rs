@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::rays::{ImageF32, Space};
 use crate::geom::Pinhole;
-use crate::geom::pose::{Pose6, compose};
+use crate::geom::pose::{Pose6, compose, mean_pose};
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::field::Field;
 use crate::nn::pose_net::{Init, OUTPUTS, PoseNet, PoseNetCache};
@@ -304,6 +304,30 @@ pub fn current_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>>
         poses[frame] = Some(compose(&anchor, rel[k]));
     }
     poses
+}
+
+/// `frame`'s pose as the mean ([`mean_pose`]) of the pose net's
+/// predictions from every triplet of `setup.triplets` that holds it after its anchor and whose
+/// anchor has a pose in `poses`: each stacks it with another partner, and so is a prediction
+/// of its own, where [`current_poses`] takes the one triplet of [`Setup::pose_order`]. With
+/// how many predictions it averaged; `None` where no triplet qualifies.
+pub fn mean_prediction(
+    state: &TrainState,
+    setup: &Setup,
+    frame: usize,
+    poses: &[Option<Affine3A>],
+) -> Option<(Affine3A, usize)> {
+    let predictions: Vec<Affine3A> = setup
+        .triplets
+        .iter()
+        .filter_map(|t| {
+            let k = t.frames[1..].iter().position(|f| *f == frame)?;
+            let anchor = poses[t.frames[0]]?;
+            let (rel, _) = predict(&state.pose_net, &setup.images, t.frames);
+            Some(compose(&anchor, rel[k]))
+        })
+        .collect();
+    mean_pose(&predictions).map(|p| (p, predictions.len()))
 }
 
 #[cfg(test)]

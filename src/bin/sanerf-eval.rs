@@ -317,9 +317,14 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
     } else {
         "pose net"
     };
-    let (mut row, per) = pose_row(trained, &poses, &refs, s.reference, &s.is_test);
-    (row.test_psnr, row.test_ssim) = render_metrics(&poses);
-    let mut rows = vec![row];
+    // A row: the poses' errors, and the test views rendered at them.
+    let row = |label: &str, poses: &[Option<Affine3A>]| {
+        let (mut row, per) = pose_row(label, poses, &refs, s.reference, &s.is_test);
+        (row.test_psnr, row.test_ssim) = render_metrics(poses);
+        (row, per)
+    };
+    let (first, per) = row(trained, &poses);
+    let mut rows = vec![first];
     if args.refine > 0 {
         let cfg = RefineConfig {
             iters: args.refine,
@@ -344,15 +349,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let (mut row, _) = pose_row(
-            &format!("refined ({} iters)", args.refine),
-            &refined,
-            &refs,
-            s.reference,
-            &s.is_test,
-        );
-        (row.test_psnr, row.test_ssim) = render_metrics(&refined);
-        rows.push(row);
+        rows.push(row(&format!("refined ({} iters)", args.refine), &refined).0);
     }
     if args.register && run.state.frame_poses.is_none() {
         let mut registered: Vec<Option<Affine3A>> = poses
@@ -365,15 +362,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
                 log::warn!("camera {frame}: not registered: {e}");
             }
         }
-        let (mut row, _) = pose_row(
-            "pose net (test views by PnP)",
-            &registered,
-            &refs,
-            s.reference,
-            &s.is_test,
-        );
-        (row.test_psnr, row.test_ssim) = render_metrics(&registered);
-        rows.push(row);
+        rows.push(row("pose net (test views by PnP)", &registered).0);
     }
     if args.mean_triplets && run.state.frame_poses.is_none() {
         let mut mean = poses.clone();
@@ -383,15 +372,7 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
                 p
             });
         }
-        let (mut row, _) = pose_row(
-            "pose net (test views, mean)",
-            &mean,
-            &refs,
-            s.reference,
-            &s.is_test,
-        );
-        (row.test_psnr, row.test_ssim) = render_metrics(&mean);
-        rows.push(row);
+        rows.push(row("pose net (test views, mean)", &mean).0);
     }
     let per_camera = (0..s.images.len())
         .map(|k| {

@@ -18,8 +18,8 @@ use sanerf::runner::{LoadedRun, load_run, progress_bar, tool_main};
 use sanerf::stages::ingest::ReferencePoses;
 use sanerf::train::eval::render_view;
 use sanerf::train::refine::{RefineConfig, refine_pose};
-use sanerf::train::register::{poses_with_registration, register_unposed};
-use sanerf::train::state::mean_prediction;
+use sanerf::train::register::{poses_with_registration, register_logged};
+use sanerf::train::state::mean_predictions;
 
 /// Evaluates a run against reference poses.
 ///
@@ -60,7 +60,7 @@ struct Args {
     #[arg(long)]
     register: bool,
     /// Also predict each test view's pose as the mean of the pose net's predictions from every
-    /// triplet that holds it (`train::state::mean_prediction`; ours), where the first row takes
+    /// triplet that holds it (`train::state::mean_predictions`; ours), where the first row takes
     /// one triplet's, and report those poses in a row of their own (a pose-net run only).
     #[arg(long)]
     mean_triplets: bool,
@@ -357,17 +357,14 @@ fn eval(args: &Args) -> anyhow::Result<Report> {
             .zip(&s.is_test)
             .map(|(p, test)| if *test { None } else { *p })
             .collect();
-        for (frame, result) in register_unposed(field, s, sampling, &mut registered) {
-            if let Err(e) = result {
-                log::warn!("camera {frame}: not registered: {e}");
-            }
-        }
+        register_logged(field, s, sampling, &mut registered);
         rows.push(row("pose net (test views by PnP)", &registered).0);
     }
     if args.mean_triplets && run.state.frame_poses.is_none() {
         let mut mean = poses.clone();
+        let means = mean_predictions(&run.state, s, &test, &poses);
         for &k in &test {
-            mean[k] = mean_prediction(&run.state, s, k, &poses).map(|(p, n)| {
+            mean[k] = means[k].map(|(p, n)| {
                 log::info!("test view {k}: the mean of {n} predictions");
                 p
             });

@@ -246,7 +246,19 @@ pub fn poses_with_registration(
     sampling: Sampling,
 ) -> Vec<Option<Affine3A>> {
     let mut poses = current_poses(state, setup);
-    for (frame, result) in register_unposed(fields, setup, sampling, &mut poses) {
+    register_logged(fields, setup, sampling, &mut poses);
+    poses
+}
+
+/// [`register_unposed`], each attempt logged: a solved pose at debug level, a failure as a
+/// warning (the frame keeps no pose).
+pub fn register_logged(
+    fields: Fields<'_>,
+    setup: &Setup,
+    sampling: Sampling,
+    poses: &mut [Option<Affine3A>],
+) {
+    for (frame, result) in register_unposed(fields, setup, sampling, poses) {
         match result {
             Ok(r) => log::debug!(
                 "camera {frame}: registered by PnP ({} of {} matches inliers)",
@@ -256,7 +268,6 @@ pub fn poses_with_registration(
             Err(e) => log::warn!("camera {frame}: no pose: {e}"),
         }
     }
-    poses
 }
 
 #[cfg(test)]

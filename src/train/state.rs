@@ -306,28 +306,41 @@ pub fn current_poses(state: &TrainState, setup: &Setup) -> Vec<Option<Affine3A>>
     poses
 }
 
-/// `frame`'s pose as the mean ([`mean_pose`]) of the pose net's
-/// predictions from every triplet of `setup.triplets` that holds it after its anchor and whose
-/// anchor has a pose in `poses`: each stacks it with another partner, and so is a prediction
-/// of its own, where [`current_poses`] takes the one triplet of [`Setup::pose_order`]. With
-/// how many predictions it averaged; `None` where no triplet qualifies.
-pub fn mean_prediction(
+/// Each of `frames`' poses as the mean ([`mean_pose`]) of the pose net's predictions from
+/// every triplet of `setup.triplets` that holds it after its anchor and whose anchor has a
+/// pose in `poses`: each stacks it with another partner, and so is a prediction of its own,
+/// where [`current_poses`] takes the one triplet of [`Setup::pose_order`]. Indexed by frame,
+/// with how many predictions each mean averaged; `None` for a frame not in `frames`, or where
+/// no triplet qualifies. One forward pass per triplet, however many of `frames` it holds.
+pub fn mean_predictions(
     state: &TrainState,
     setup: &Setup,
-    frame: usize,
+    frames: &[usize],
     poses: &[Option<Affine3A>],
-) -> Option<(Affine3A, usize)> {
-    let predictions: Vec<Affine3A> = setup
-        .triplets
+) -> Vec<Option<(Affine3A, usize)>> {
+    let mut wanted = vec![false; setup.images.len()];
+    for &f in frames {
+        wanted[f] = true;
+    }
+    let mut predictions = vec![Vec::new(); setup.images.len()];
+    for t in &setup.triplets {
+        if !t.frames[1..].iter().any(|&f| wanted[f]) {
+            continue;
+        }
+        let Some(anchor) = poses[t.frames[0]] else {
+            continue;
+        };
+        let (rel, _) = predict(&state.pose_net, &setup.images, t.frames);
+        for (k, &f) in t.frames[1..].iter().enumerate() {
+            if wanted[f] {
+                predictions[f].push(compose(&anchor, rel[k]));
+            }
+        }
+    }
+    predictions
         .iter()
-        .filter_map(|t| {
-            let k = t.frames[1..].iter().position(|f| *f == frame)?;
-            let anchor = poses[t.frames[0]]?;
-            let (rel, _) = predict(&state.pose_net, &setup.images, t.frames);
-            Some(compose(&anchor, rel[k]))
-        })
-        .collect();
-    mean_pose(&predictions).map(|p| (p, predictions.len()))
+        .map(|p| mean_pose(p).map(|m| (m, p.len())))
+        .collect()
 }
 
 #[cfg(test)]

@@ -43,19 +43,6 @@ pub struct PoseNetGrad {
     pub biases: Vec<Vec<f32>>,
 }
 
-impl PoseNetCache {
-    /// The head's input, globally average-pooled: one value per channel of the last hidden
-    /// layer. The outputs are `scale * (W f + b)` of these features `f`, with the 1x1 head's
-    /// weights `W` and biases `b` ([`PoseNet::fit_head`]).
-    pub fn head_features(&self) -> Vec<f32> {
-        let (x, h, w) = self
-            .inputs
-            .last()
-            .expect("a forward pass caches every layer's input");
-        global_average_pool(x, x.len() / (h * w).max(1))
-    }
-}
-
 impl PoseNetGrad {
     /// The parameters' gradients as flat tensors, each layer's weight then bias (the order of
     /// `train::state::pose_net_params`).
@@ -161,61 +148,6 @@ impl PoseNet {
         (out, cache)
     }
 
-    /// Refits the 1x1 head alone, in closed form, to the outputs `targets` of the inputs whose
-    /// [`PoseNetCache::head_features`] are `features`: the ridge least squares
-    /// `min sum_k |scale (W f_k + b) - y_k|^2 + ridge * scale^2 * tr |[W b] - [W0 b0]|^2`, where
-    /// `[W0 b0]` is the head as it was and `tr` the mean diagonal of the features' Gram matrix
-    /// (with the bias's column), so that `ridge` does not depend on the features' scale. With
-    /// fewer inputs than the head has columns (257) and a small `ridge`, the head then gives
-    /// the targets nearly exactly, by the least change. `None`, with nothing changed, when the
-    /// system is not positive definite (no inputs, a `ridge` of 0 with too few of them).
-    ///
-    /// # Panics
-    /// When a feature vector's length is not the head's input count.
-    pub fn fit_head(
-        &mut self,
-        features: &[Vec<f32>],
-        targets: &[[f32; OUTPUTS]],
-        ridge: f64,
-    ) -> Option<()> {
-        use nalgebra::DMatrix;
-        let head = self.layers.last_mut().expect("the net has a head");
-        let n = head.inputs;
-        let g = DMatrix::from_fn(features.len(), n + 1, |k, c| {
-            assert_eq!(features[k].len(), n, "a feature vector per input channel");
-            features[k].get(c).map_or(1.0, |&v| f64::from(v))
-        });
-        let mut a = g.transpose() * &g;
-        let lambda = ridge * a.trace() / (n + 1) as f64;
-        for c in 0..=n {
-            a[(c, c)] += lambda;
-        }
-        let chol = a.cholesky()?;
-        // One column per output: its weights, then its bias.
-        let theta0 = DMatrix::from_fn(n + 1, OUTPUTS, |c, o| {
-            f64::from(if c < n {
-                head.weight[o * n + c]
-            } else {
-                head.bias[o]
-            })
-        });
-        let scale = f64::from(self.scale);
-        let y = DMatrix::from_fn(features.len(), OUTPUTS, |k, o| {
-            f64::from(targets[k][o]) / scale
-        });
-        let theta = &theta0 + chol.solve(&(g.transpose() * (y - &g * &theta0)));
-        for (o, column) in theta.column_iter().enumerate() {
-            for (w, v) in head.weight[o * n..(o + 1) * n]
-                .iter_mut()
-                .zip(column.iter())
-            {
-                *w = *v as f32;
-            }
-            head.bias[o] = column[n] as f32;
-        }
-        Some(())
-    }
-
     /// The gradients of every layer's parameters and of the input, from `d_out`.
     pub fn backward(&self, cache: &PoseNetCache, d_out: &[f32; OUTPUTS]) -> PoseNetGrad {
         let scaled: Vec<f32> = d_out.iter().map(|g| self.scale * g).collect();
@@ -257,110 +189,6 @@ mod tests {
             "{out:?}"
         );
         assert_eq!(PoseNet::new(7), net, "the same seed gives the same weights");
-    }
-
-    /// A He-initialised net's outputs and head features for `n` different 16x16 inputs.
-    fn features_of(net: &PoseNet, n: usize) -> (Vec<[f32; OUTPUTS]>, Vec<Vec<f32>>) {
-        (0..n)
-            .map(|k| {
-                let x: Vec<f32> = (0..9 * 16 * 16)
-                    .map(|i| (((i * (31 + 2 * k) + 7 * k) % 23) as f32 / 11.5) - 1.0)
-                    .collect();
-                let (out, cache) = net.forward(x, 16, 16);
-                (out, cache.head_features())
-            })
-            .unzip()
-    }
-
-    #[test]
-    fn fit_head_reaches_few_targets_by_the_least_change() {
-        let mut net = PoseNet::with_init(5, Init::He);
-        let (outs, features) = features_of(&net, 6);
-        let before = net.clone();
-        net.fit_head(&features, &outs, 1e-9)
-            .expect("positive definite");
-        let moved = |a: &PoseNet, b: &PoseNet| -> f32 {
-            let (ha, hb) = (&a.layers[7], &b.layers[7]);
-            ha.weight
-                .iter()
-                .chain(&ha.bias)
-                .zip(hb.weight.iter().chain(&hb.bias))
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f32::max)
-        };
-        assert!(moved(&net, &before) < 1e-5, "{}", moved(&net, &before));
-        // Targets 0.02 away from the outputs, in every value: six inputs pin them exactly.
-        let targets: Vec<[f32; OUTPUTS]> = outs
-            .iter()
-            .enumerate()
-            .map(|(k, o)| std::array::from_fn(|i| o[i] + 0.02 * ((k + i) % 3) as f32 - 0.02))
-            .collect();
-        net.fit_head(&features, &targets, 1e-9)
-            .expect("positive definite");
-        let (after, _) = features_of(&net, 6);
-        for (a, t) in after.iter().zip(&targets) {
-            for (x, y) in a.iter().zip(t) {
-                assert!((x - y).abs() < 2e-5, "output {x} vs target {y}");
-            }
-        }
-        assert!(net.layers[..7] == before.layers[..7], "only the head moves");
-    }
-
-    #[test]
-    fn fit_head_is_the_ridge_minimum() {
-        // With a large ridge the fit is a compromise; at its minimum the objective's gradient
-        // in the head's values (each output row's weights, then its bias) is zero.
-        let ridge = 0.3;
-        let net0 = PoseNet::with_init(9, Init::He);
-        let (outs, features) = features_of(&net0, 4);
-        let targets: Vec<[f32; OUTPUTS]> = outs
-            .iter()
-            .map(|o| std::array::from_fn(|i| o[i] + 0.01 * (i + 1) as f32))
-            .collect();
-        let mut net = net0.clone();
-        net.fit_head(&features, &targets, ridge)
-            .expect("positive definite");
-        let (h0, h) = (&net0.layers[7], &net.layers[7]);
-        let cols = h.inputs + 1;
-        let g = |k: usize, c: usize| features[k].get(c).map_or(1.0, |&v| f64::from(v));
-        let trace: f64 = (0..cols)
-            .map(|c| (0..features.len()).map(|k| g(k, c).powi(2)).sum::<f64>())
-            .sum::<f64>()
-            / cols as f64;
-        let s = f64::from(net.scale);
-        let value = |head: &Conv2d, o: usize, c: usize| {
-            f64::from(if c < head.inputs {
-                head.weight[o * head.inputs + c]
-            } else {
-                head.bias[o]
-            })
-        };
-        let target = |k: usize, o: usize| f64::from(targets[k][o]);
-        for o in 0..OUTPUTS {
-            let predict = |k: usize| s * (0..cols).map(|c| value(h, o, c) * g(k, c)).sum::<f64>();
-            // Per column, the data term and the ridge term of the gradient, which must cancel.
-            let terms: Vec<(f64, f64)> = (0..cols)
-                .map(|c| {
-                    let data: f64 = (0..features.len())
-                        .map(|k| s * (predict(k) - target(k, o)) * g(k, c))
-                        .sum();
-                    (
-                        data,
-                        ridge * trace * s * s * (value(h, o, c) - value(h0, o, c)),
-                    )
-                })
-                .collect();
-            let size = terms
-                .iter()
-                .map(|(d, p)| d.abs() + p.abs())
-                .fold(0.0, f64::max);
-            let worst = terms.iter().map(|(d, p)| (d + p).abs()).fold(0.0, f64::max);
-            assert!(size > 0.0, "output {o}: the fit moved nothing");
-            assert!(
-                worst < 1e-3 * size,
-                "output {o}: gradient {worst} of terms up to {size}"
-            );
-        }
     }
 
     #[test]

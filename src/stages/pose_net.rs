@@ -83,10 +83,6 @@ pub struct PoseNetConfig {
     /// `lr` to a tenth of it over the fit: a pose-net forward and backward pass each, about
     /// 0.13 s on one core at 504x378).
     pub epipolar_fit_passes: usize,
-    /// `cnn`: after the fit's passes, refit the net's 1x1 head alone to the polished poses in
-    /// closed form (a ridge least squares over the training triplets' pooled features; ours),
-    /// which places up to 256 triplets' poses nearly exactly where the polish put them.
-    pub epipolar_fit_head: bool,
     /// Where set (0: never; default 1.333, as every real-scene preset), each epipolar polish,
     /// the sfm start and known poses then scale the world about the reference camera so that
     /// the nearest 1 % of the training correspondences, triangulated at the polished poses,
@@ -122,7 +118,6 @@ impl Default for PoseNetConfig {
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
             epipolar_fit_passes: 30,
-            epipolar_fit_head: false,
             rescale_near: 1.333,
             accumulate: 1,
         }
@@ -369,18 +364,18 @@ fn epipolar_polish_system(
     let state = &mut trainer.0;
     let Some(fp) = &mut state.frame_poses else {
         let poses = current_poses(state, s);
+        let settings = (
+            cfg.epipolar_huber_px,
+            cfg.epipolar_steps,
+            cfg.epipolar_fit_passes,
+        );
         let Some((placed, r)) = polish_net(
             &mut state.pose_net,
             cfg.adam(),
             s,
             &poses,
             &matches,
-            (
-                cfg.epipolar_huber_px,
-                cfg.epipolar_steps,
-                cfg.epipolar_fit_passes,
-                cfg.epipolar_fit_head,
-            ),
+            settings,
             near_depth,
         ) else {
             log::warn!(
@@ -401,18 +396,13 @@ fn epipolar_polish_system(
         state.pose_grad_sum = (Vec::new(), 0);
         log::info!(
             "step {}: epipolar polish of {} matches, RMS {:.3} -> {:.3} px in {} steps; pose net \
-             fitted in {} passes{}, output RMS {:.5} -> {:.5}{}",
+             fitted in {} passes, output RMS {:.5} -> {:.5}{}",
             step.0,
             matches.len(),
             r.solve.rms_px_before,
             r.solve.rms_px_after,
             r.solve.steps,
             cfg.epipolar_fit_passes,
-            if cfg.epipolar_fit_head {
-                " and its head refitted"
-            } else {
-                ""
-            },
             r.fit_rms.0,
             r.fit_rms.1,
             rescaled(r.scale)

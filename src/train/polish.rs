@@ -32,12 +32,6 @@ const MIN_VIEW_MATCHES: usize = 8;
 /// was 0.0374, from 0.0482 before it; falling to 1/10 it was 0.0068, to 1/100 0.0081.
 const FIT_LR_DECAY: f32 = 0.1;
 
-/// The ridge of the closed-form refit of the pose net's head after the fit's passes
-/// ([`PoseNet::fit_head`], relative to the features' mean square): small enough that the head
-/// reaches the polished poses of up to 256 triplets nearly exactly, large enough to keep the
-/// system well conditioned.
-const HEAD_RIDGE: f64 = 1e-6;
-
 /// The quantile of the training correspondences' triangulated depths that [`rescale_to_near`]
 /// places: LLFF's loader takes the 0.1 % of COLMAP's cleaned points; SIFT matches have more
 /// outliers.
@@ -301,8 +295,7 @@ pub struct NetPolishReport {
 /// triplet one step of a fresh Adam (`adam`, its learning rate falling exponentially to
 /// [`FIT_LR_DECAY`] of `adam.lr` over the fit) on half the squared difference of the net's
 /// outputs from the triplet's polished relative poses (rescaled first with `near_depth`, as
-/// [`polish`] does); then, with `head`, the 1x1 head alone is refitted to them in closed form
-/// ([`PoseNet::fit_head`], [`HEAD_RIDGE`]). Returns the polished poses (`None`
+/// [`polish`] does). Returns the polished poses (`None`
 /// where `poses` has none, and for test views), the anchors of the steps that follow; `None`
 /// alone, with nothing changed, when a training camera has no pose yet.
 pub fn polish_net(
@@ -311,7 +304,7 @@ pub fn polish_net(
     setup: &Setup,
     poses: &[Option<Affine3A>],
     matches: &[BearingMatch],
-    (huber_px, steps, passes, head): (f64, usize, usize, bool),
+    (huber_px, steps, passes): (f64, usize, usize),
     near_depth: Option<f64>,
 ) -> Option<(Vec<Option<Affine3A>>, NetPolishReport)> {
     let train = |k: usize| !setup.is_test[k];
@@ -329,7 +322,7 @@ pub fn polish_net(
     let placed = (0..targets.len())
         .map(|k| train(k).then_some(targets[k]))
         .collect();
-    let fit_rms = fit_net(net, adam, setup, &targets, (passes, head));
+    let fit_rms = fit_net(net, adam, setup, &targets, passes);
     let report = NetPolishReport {
         solve: solve_report,
         fit_rms,
@@ -345,7 +338,7 @@ fn fit_net(
     adam: AdamConfig,
     setup: &Setup,
     world_from_camera: &[Affine3A],
-    (passes, head): (usize, bool),
+    passes: usize,
 ) -> (f32, f32) {
     let triplets: Vec<&TripletView> = setup.train_triplets().collect();
     let targets: Vec<[f32; OUTPUTS]> = triplets
@@ -387,16 +380,7 @@ fn fit_net(
             }
         }
     }
-    if head {
-        let features: Vec<Vec<f32>> = triplets
-            .iter()
-            .map(|t| forward(net, t).1.head_features())
-            .collect();
-        if net.fit_head(&features, &targets, HEAD_RIDGE).is_none() {
-            log::warn!("the pose net's head was not refitted: its system is singular");
-        }
-    }
-    let after = if passes == 0 && !head {
+    let after = if passes == 0 {
         before
     } else {
         squares(&all(net))

@@ -28,6 +28,7 @@ const SPEC: SceneSpec = SceneSpec {
     max_turn_deg: 10.0,
     sphere_depth: 3.2,
     depth_jitter: 0.0,
+    k1: 0.0,
     seed: 1,
 };
 
@@ -95,4 +96,48 @@ fn the_sfm_start_poses_views_far_apart() {
         !out.status.success() && stderr.contains("pose_net.start"),
         "{stderr}"
     );
+}
+
+/// Through a lens with LLFF's kind of distortion (SIMPLE_RADIAL, here k1 = 0.08: about 4 px at
+/// the corners of these 160x120 images, as flower's 0.025 is at 504x378), the start meets the
+/// bounds above when it models the lens (`ingest.distortion`, the default), and is worse when
+/// it does not, as sanerf was before it.
+#[test]
+fn the_sfm_start_models_the_lens_distortion() {
+    let dir = temp_dir("sfm_start_lens");
+    let scene = Scene::new(SceneSpec { k1: 0.08, ..SPEC });
+    scene.write(&dir.join("scene")).unwrap();
+    let pipeline = dir.join("sfm.toml");
+    std::fs::write(&pipeline, PIPELINE).unwrap();
+    let errors = |distortion: bool| {
+        let run_dir = dir.join(format!("run-{distortion}"));
+        let out = run(&[
+            pipeline.to_str().unwrap(),
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--set",
+            &format!("ingest.distortion={distortion}"),
+        ]);
+        out.status
+            .success()
+            .then(|| pose_errors(&run_dir, &scene.poses))
+    };
+    let modelled = errors(true).expect("the start fails with the lens modelled");
+    assert!(
+        modelled.ate_ratio <= 0.009 && modelled.rotation_deg <= 0.45,
+        "the lens modelled: ATE {:.2} % of the path (at most 0.9 %), rotation {:.2} deg (at most \
+         0.45)",
+        100.0 * modelled.ate_ratio,
+        modelled.rotation_deg
+    );
+    // Ignored, the first pair's essential matrix kept 27 of its 30 matches within 1 px (2026-12-25),
+    // too few to start; where it starts, it must be worse.
+    if let Some(ignored) = errors(false) {
+        assert!(
+            ignored.rotation_deg > 2.0 * modelled.rotation_deg,
+            "the lens ignored: rotation {:.2} deg against {:.2} modelled",
+            ignored.rotation_deg,
+            modelled.rotation_deg
+        );
+    }
 }

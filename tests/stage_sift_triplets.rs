@@ -38,6 +38,7 @@ fn systems_write_outputs_and_messages_that_restore() {
     let out = ingest_scene(&scene());
     let mut world = World::new();
     world.insert_resource(out.images.clone());
+    world.insert_resource(out.intrinsics.clone());
     world.insert_resource(SiftTripletsConfig::default());
     world.insert_resource(ReferenceFrameConfig::default());
     world.insert_resource(McapLog::new(LogTarget::Memory, RunMetadata::default()));
@@ -105,7 +106,7 @@ fn counts_are_identical_from_run_to_run_and_across_thread_counts() {
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| sift_triplets::sift_triplets(&images, &cfg, &|| {}).unwrap())
+        pool.install(|| sift_triplets::sift_triplets(&images, None, &cfg, &|| {}).unwrap())
     };
     let a = run(1);
     let b = run(2);
@@ -124,8 +125,8 @@ fn a_textureless_image_has_no_features_and_a_clear_coverage_error() {
         height: h,
         rgb: vec![128; (w * h * 3) as usize],
     };
-    let out =
-        sift_triplets::sift_triplets(&images, &SiftTripletsConfig::default(), &|| {}).unwrap();
+    let out = sift_triplets::sift_triplets(&images, None, &SiftTripletsConfig::default(), &|| {})
+        .unwrap();
     assert!(out.features.0[3].keypoints.is_empty());
     let dup = duplicates(&images);
     let err = select_reference_frame(
@@ -145,8 +146,8 @@ fn duplicated_images_are_handled_and_reported() {
     let mut images = ingest_scene(&scene()).images;
     images.0.truncate(6);
     images.0[4] = images.0[1].clone();
-    let out =
-        sift_triplets::sift_triplets(&images, &SiftTripletsConfig::default(), &|| {}).unwrap();
+    let out = sift_triplets::sift_triplets(&images, None, &SiftTripletsConfig::default(), &|| {})
+        .unwrap();
     let dup = duplicates(&images);
     assert_eq!(dup[4], Some(1));
     let pair = out.pairs.get(1, 4).unwrap();
@@ -166,6 +167,17 @@ fn duplicated_images_are_handled_and_reported() {
 }
 
 /// Median symmetric epipolar distance of the verified matches under the reference poses.
+/// The stage at its defaults on an ingested scene, its pairs verified with the lenses modelled.
+fn sift_with_lenses(out: &IngestOutput) -> sift_triplets::SiftOutput {
+    sift_triplets::sift_triplets(
+        &out.images,
+        Some(&out.intrinsics),
+        &SiftTripletsConfig::default(),
+        &|| {},
+    )
+    .unwrap()
+}
+
 fn epipolar_median(out: &IngestOutput, pairs: &PairMatches, features: &Features) -> (f64, usize) {
     let mut d = Vec::new();
     for p in &pairs.pairs {
@@ -176,13 +188,14 @@ fn epipolar_median(out: &IngestOutput, pairs: &PairMatches, features: &Features)
         let f = fundamental_from_poses(&out.intrinsics.0[i], &pi, &out.intrinsics.0[j], &pj);
         for (m, &ok) in p.matches.iter().zip(&p.inlier) {
             if ok {
+                // The reference poses hold for the pixels with the lens distortion undone.
+                let at = |k: usize, kp: sanerf::stages::sift_triplets::Keypoint| {
+                    let p = out.intrinsics.0[k].undistorted_pixel(f64::from(kp.x), f64::from(kp.y));
+                    [p.x, p.y]
+                };
                 let a = features.0[i].keypoints[m[0] as usize];
                 let b = features.0[j].keypoints[m[1] as usize];
-                d.push(symmetric_epipolar_distance(
-                    &f,
-                    [f64::from(a.x), f64::from(a.y)],
-                    [f64::from(b.x), f64::from(b.y)],
-                ));
+                d.push(symmetric_epipolar_distance(&f, at(i, a), at(j, b)));
             }
         }
     }
@@ -207,9 +220,7 @@ fn shared_scenes_epipolar_accuracy() {
         ("templeRing", false),
     ] {
         let out = ingest_scene(&root.join(scene));
-        let sift =
-            sift_triplets::sift_triplets(&out.images, &SiftTripletsConfig::default(), &|| {})
-                .unwrap();
+        let sift = sift_with_lenses(&out);
         let (median, count) = epipolar_median(&out, &sift.pairs, &sift.features);
         let n = out.images.0.len();
         let cfg = ReferenceFrameConfig {
@@ -247,8 +258,7 @@ fn generated_scene_matches_satisfy_its_exact_epipolar_geometry() {
     scene.write(&dir).unwrap();
     let out = ingest_scene(&dir);
     assert_eq!(out.images.0.len(), 8);
-    let sift =
-        sift_triplets::sift_triplets(&out.images, &SiftTripletsConfig::default(), &|| {}).unwrap();
+    let sift = sift_with_lenses(&out);
     let (median, count) = epipolar_median(&out, &sift.pairs, &sift.features);
     eprintln!(
         "generated scene: {count} verified matches, median symmetric epipolar distance {median:.3} px"

@@ -34,6 +34,10 @@ struct Args {
     /// Camera offsets along the viewing axis, uniform in +-this (scene units).
     #[arg(long, default_value_t = 0.0)]
     depth_jitter: f64,
+    /// The lens's radial distortion, COLMAP's SIMPLE_RADIAL k1 (0: a pinhole; LLFF's fern has
+    /// 0.020, flower 0.025).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    k1: f64,
     /// Seed of the textures.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -50,6 +54,7 @@ fn main() -> std::process::ExitCode {
         max_turn_deg: a.max_turn_deg,
         sphere_depth: a.sphere_depth,
         depth_jitter: a.depth_jitter,
+        k1: a.k1,
         seed: a.seed,
     });
     match scene.write(&a.dir) {

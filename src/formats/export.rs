@@ -122,11 +122,16 @@ pub fn transforms_json(views: &[View], image_dir: &str) -> serde_json::Value {
             let gl = DAffine3 { matrix3: glam::DMat3::from_cols(m.x_axis, -m.y_axis, -m.z_axis), translation: v.world_from_camera.translation };
             let r = rows_from_affine(&gl);
             let c = &v.camera;
-            serde_json::json!({
+            let mut frame = serde_json::json!({
                 "file_path": format!("{image_dir}/{}", v.name),
                 "transform_matrix": [&r[0..4], &r[4..8], &r[8..12], [0.0, 0.0, 0.0, 1.0]],
                 "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx + 0.5, "cy": c.cy + 0.5, "w": c.width, "h": c.height,
-            })
+            });
+            // nerfstudio's OPENCV keys, in OpenCV's order `k1 k2 p1 p2 k3`.
+            for (key, v) in ["k1", "k2", "p1", "p2", "k3"].into_iter().zip(&c.distortion) {
+                frame[key] = serde_json::json!(v);
+            }
+            frame
         })
         .collect();
     serde_json::json!({ "camera_model": "OPENCV", "frames": frames })

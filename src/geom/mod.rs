@@ -15,6 +15,7 @@ pub mod code_ate;
 pub mod coplanarity;
 pub mod epipolar_solve;
 pub mod euler;
+pub mod lens;
 pub mod path;
 pub mod pose;
 pub mod rays;
@@ -72,6 +73,58 @@ impl Pinhole {
             height,
             distortion: self.distortion.clone(),
         }
+    }
+
+    /// Whether the lens model bends rays (a nonzero distortion coefficient).
+    pub fn is_distorted(&self) -> bool {
+        self.distortion.iter().any(|v| *v != 0.0)
+    }
+
+    /// The undistorted normalised image coordinates (`z = 1`) of pixel `(x, y)`. Where the
+    /// inverse of the lens model does not converge (see [`Self::distortion_inverts`]) the pixel's
+    /// distorted coordinates.
+    pub fn normalised(&self, x: f64, y: f64) -> glam::DVec2 {
+        let q = glam::DVec2::new((x - self.cx) / self.fx, (y - self.cy) / self.fy);
+        if self.is_distorted() {
+            lens::undistort(&self.distortion, q).unwrap_or(q)
+        } else {
+            q
+        }
+    }
+
+    /// Where pixel `(x, y)` would lie without the lens distortion (the same `K`).
+    pub fn undistorted_pixel(&self, x: f64, y: f64) -> glam::DVec2 {
+        let p = self.normalised(x, y);
+        glam::DVec2::new(p.x * self.fx + self.cx, p.y * self.fy + self.cy)
+    }
+
+    /// The pixel of the undistorted normalised image coordinates `p`.
+    pub fn pixel(&self, p: glam::DVec2) -> glam::DVec2 {
+        let q = lens::distort(&self.distortion, p);
+        glam::DVec2::new(q.x * self.fx + self.cx, q.y * self.fy + self.cy)
+    }
+
+    /// Whether the lens model inverts over the whole image: at its corners and edge midpoints
+    /// [`Self::normalised`] converges and maps back to the pixel within 1e-6 px.
+    pub fn distortion_inverts(&self) -> bool {
+        if !self.is_distorted() {
+            return true;
+        }
+        let (w, h) = (f64::from(self.width) - 0.5, f64::from(self.height) - 0.5);
+        [
+            (-0.5, -0.5),
+            (w, -0.5),
+            (-0.5, h),
+            (w, h),
+            (w / 2.0, -0.5),
+            (-0.5, h / 2.0),
+        ]
+        .into_iter()
+        .all(|(x, y)| {
+            let q = glam::DVec2::new((x - self.cx) / self.fx, (y - self.cy) / self.fy);
+            lens::undistort(&self.distortion, q)
+                .is_some_and(|p| (self.pixel(p) - glam::DVec2::new(x, y)).length() < 1e-6)
+        })
     }
 
     /// The row-major 3x3 camera matrix K.
@@ -186,6 +239,24 @@ pub fn symmetric_epipolar_distance(f: &DMat3, x_a: [f64; 2], x_b: [f64; 2]) -> f
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// LLFF's lens inverts over its image; a barrel strong enough to fold over inside the
+    /// image does not, and neither would any of its rays be right.
+    #[test]
+    fn distortion_inverts_over_the_image_or_is_refused() {
+        let mut cam = Pinhole::centred(447.0, 504, 378);
+        assert!(cam.distortion_inverts());
+        cam.distortion = vec![0.025];
+        assert!(cam.distortion_inverts());
+        let p = cam.undistorted_pixel(0.0, 0.0);
+        let back = cam.pixel(cam.normalised(0.0, 0.0));
+        // k1 > 0 images the corner about 3 px further out than a pinhole would.
+        assert!(p.x > 2.5 && p.y > 2.0, "{p}");
+        assert!(back.length() < 1e-9, "{back}");
+        // x (1 - 1.5 r^2) turns back at r^2 = 0.22, inside the corners' 0.5.
+        cam.distortion = vec![-1.5];
+        assert!(!cam.distortion_inverts());
+    }
 
     #[test]
     fn rows_round_trip() {

@@ -14,8 +14,13 @@ pub struct Ray {
     pub direction: Vec3,
 }
 
-/// The camera-frame direction (z = 1) through pixel `(x, y)` (OpenCV pixel centres).
+/// The camera-frame direction (z = 1) through pixel `(x, y)` (OpenCV pixel centres), the lens
+/// distortion undone ([`Pinhole::normalised`], in `f64`).
 pub fn camera_direction(camera: &Pinhole, x: f32, y: f32) -> Vec3 {
+    if camera.is_distorted() {
+        let p = camera.normalised(f64::from(x), f64::from(y));
+        return Vec3::new(p.x as f32, p.y as f32, 1.0);
+    }
     Vec3::new(
         (x - camera.cx as f32) / camera.fx as f32,
         (y - camera.cy as f32) / camera.fy as f32,
@@ -128,6 +133,32 @@ pub fn sample_pdf(bin_edges: &[f32], weights: &[f32], u: &[f32]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Through the pixel where a distorted lens images a point, the ray leads to that point;
+    /// the lens ignored, it misses by pixels at the image's edge.
+    #[test]
+    fn camera_direction_undoes_the_lens_distortion() {
+        let mut cam = Pinhole::centred(447.0, 504, 378);
+        cam.distortion = vec![0.025, -0.01, 0.0005, -0.0003];
+        let mut worst = 0.0f32;
+        let mut ignored = 0.0f32;
+        for (x, y) in [
+            (0.5, 0.4),
+            (-0.55, 0.41),
+            (0.1, -0.2),
+            (-0.3, -0.3),
+            (0.0, 0.0),
+        ] {
+            let px = cam.pixel(glam::DVec2::new(x, y));
+            let d = camera_direction(&cam, px.x as f32, px.y as f32);
+            worst = worst.max((d - Vec3::new(x as f32, y as f32, 1.0)).length() * 447.0);
+            let plain = Pinhole::centred(447.0, 504, 378);
+            let d = camera_direction(&plain, px.x as f32, px.y as f32);
+            ignored = ignored.max((d - Vec3::new(x as f32, y as f32, 1.0)).length() * 447.0);
+        }
+        assert!(worst < 1e-3, "off by {worst} px");
+        assert!(ignored > 2.0, "the lens ignored, off by only {ignored} px");
+    }
 
     #[test]
     fn the_principal_point_ray_is_the_optical_axis() {

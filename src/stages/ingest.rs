@@ -77,6 +77,10 @@ pub struct IngestConfig {
     pub cx: Option<f64>,
     /// Principal point y, pixels of the source images; defaults to the centre.
     pub cy: Option<f64>,
+    /// Use the lens distortion that the scene file gives (`k1 k2 p1 p2 k3`; LLFF's COLMAP
+    /// SIMPLE_RADIAL `k1`, which its images keep), ours: every bearing and ray then leaves its
+    /// pixel through the lens model. `false` drops it, as nerf-pytorch and the paper's code do.
+    pub distortion: bool,
     /// Every `test_every`-th view (index % n == 0) is a test view; 0 means none (DESIGN.md §4).
     pub test_every: u32,
     /// How an alpha channel becomes RGB.
@@ -97,6 +101,7 @@ impl Default for IngestConfig {
             fy: None,
             cx: None,
             cy: None,
+            distortion: true,
             test_every: DEFAULT_TEST_EVERY,
             alpha: AlphaMode::White,
         }
@@ -160,6 +165,19 @@ pub enum IngestError {
         want_w: u32,
         /// The first image's height.
         want_h: u32,
+    },
+    /// A lens distortion that folds over inside the image, so no ray leaves some pixels.
+    #[error(
+        "{path}: the lens distortion {coefficients:?} (from the {origin}) does not invert over \
+         the image; check the coefficients, or set ingest.distortion = false"
+    )]
+    Distortion {
+        /// The image.
+        path: PathBuf,
+        /// `k1 k2 p1 p2 k3`.
+        coefficients: Vec<f64>,
+        /// Where the intrinsics came from.
+        origin: &'static str,
     },
     /// No intrinsics for an image from the configured source.
     #[error("{path}: no intrinsics: {why}")]
@@ -343,6 +361,17 @@ pub fn ingest(
             h,
             &frame.path,
         )?;
+        let mut cam = cam;
+        if !cfg.distortion {
+            cam.distortion.clear();
+        }
+        if !cam.distortion_inverts() {
+            return Err(IngestError::Distortion {
+                path: frame.path.clone(),
+                coefficients: cam.distortion,
+                origin: source,
+            });
+        }
         let (tw, th) = target(w, h);
         let rgb = if (tw, th) == (w, h) {
             d.rgb.clone()

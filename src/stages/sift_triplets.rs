@@ -25,11 +25,12 @@ use prost::Message as _;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::ingest::{Images, TrainImage};
+use super::ingest::{Images, Intrinsics, TrainImage};
 use super::{PipelineError, Stage, record_outcome, stage_enabled};
 use crate::channels::proto;
 use crate::channels::{McapLog, StageRecord, StageWriter, camera_topic};
 use crate::config::{Bound, check};
+use crate::geom::Pinhole;
 
 /// Length of a SIFT descriptor.
 pub const DESCRIPTOR_LEN: usize = 128;
@@ -401,8 +402,8 @@ fn ratio_matches(knn: &Knn2, ratio: f64) -> Vec<[u32; 2]> {
 pub fn match_pair(
     i: usize,
     j: usize,
-    a: &ImageFeatures,
-    b: &ImageFeatures,
+    [a, b]: [&ImageFeatures; 2],
+    lenses: Option<[&Pinhole; 2]>,
     image_size: (u32, u32),
     duplicate: bool,
     cfg: &SiftTripletsConfig,
@@ -433,13 +434,23 @@ pub fn match_pair(
         if cfg.verification == Verification::None {
             inlier.fill(true);
         } else {
+            let point = |f: &ImageFeatures, k: u32, lens: Option<&Pinhole>| {
+                let p = f.keypoints[k as usize];
+                match lens.filter(|l| l.is_distorted()) {
+                    Some(l) => {
+                        let q = l.undistorted_pixel(f64::from(p.x), f64::from(p.y));
+                        Point2f::new(q.x as f32, q.y as f32)
+                    }
+                    None => Point2f::new(p.x, p.y),
+                }
+            };
             let pa: Vector<Point2f> = matches
                 .iter()
-                .map(|m| Point2f::new(a.keypoints[m[0] as usize].x, a.keypoints[m[0] as usize].y))
+                .map(|m| point(a, m[0], lenses.map(|l| l[0])))
                 .collect();
             let pb: Vector<Point2f> = matches
                 .iter()
-                .map(|m| Point2f::new(b.keypoints[m[1] as usize].x, b.keypoints[m[1] as usize].y))
+                .map(|m| point(b, m[1], lenses.map(|l| l[1])))
                 .collect();
             let mut mask = Mat::default();
             let what = || format!("verifying pair ({i}, {j})");
@@ -554,12 +565,15 @@ pub fn triplets(features: &Features, pairs: &PairMatches) -> Triplets {
     Triplets(per_anchor.into_iter().flatten().collect())
 }
 
-/// The whole stage on `images`. `progress` is called once per image and once per pair.
+/// The whole stage on `images`. `progress` is called once per image and once per pair. With
+/// `cameras`, each pair is verified on its keypoints with the lens distortion undone (the
+/// keypoints themselves stay where SIFT found them).
 ///
 /// # Errors
 /// When OpenCV fails.
 pub fn sift_triplets(
     images: &Images,
+    cameras: Option<&Intrinsics>,
     cfg: &SiftTripletsConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<SiftOutput, SiftError> {
@@ -584,7 +598,16 @@ pub fn sift_triplets(
         .map(|&(i, j)| {
             let size = (images.0[i].width, images.0[i].height);
             let duplicate = dup[j] == Some(i) || (dup[j].is_some() && dup[j] == dup[i]);
-            let p = match_pair(i, j, &features[i], &features[j], size, duplicate, cfg);
+            let lenses = cameras.map(|c| [&c.0[i], &c.0[j]]);
+            let p = match_pair(
+                i,
+                j,
+                [&features[i], &features[j]],
+                lenses,
+                size,
+                duplicate,
+                cfg,
+            );
             progress();
             p
         })
@@ -787,13 +810,15 @@ fn sift_triplets_system(
     mut commands: Commands,
     cfg: Res<SiftTripletsConfig>,
     images: Res<Images>,
+    cameras: Option<Res<Intrinsics>>,
     mut log: ResMut<McapLog>,
 ) -> Result<(), PipelineError> {
     // Opened first, so that the stage's time (/pipeline/stage_secs) covers its work.
     let mut w = log.begin(Stage::SiftTriplets)?;
     let n = images.0.len() as u64;
     let bar = crate::runner::progress_bar("sift_triplets", Some(n + n * n.saturating_sub(1) / 2));
-    let out = sift_triplets(&images, &cfg, &|| bar.inc(1)).map_err(PipelineError::Sift)?;
+    let out = sift_triplets(&images, cameras.as_deref(), &cfg, &|| bar.inc(1))
+        .map_err(PipelineError::Sift)?;
     bar.finish_and_clear();
     let kps: Vec<usize> = out.features.0.iter().map(|f| f.keypoints.len()).collect();
     let verified: Vec<usize> = out.pairs.pairs.iter().map(PairMatch::inliers).collect();
@@ -915,12 +940,12 @@ mod tests {
             min_pair_matches: 0,
             ..SiftTripletsConfig::default()
         };
-        let all = match_pair(0, 1, &a, &b, (64, 48), false, &cfg).unwrap();
+        let all = match_pair(0, 1, [&a, &b], None, (64, 48), false, &cfg).unwrap();
         let capped = SiftTripletsConfig {
             max_distance_factor: 1.05,
             ..cfg
         };
-        let kept = match_pair(0, 1, &a, &b, (64, 48), false, &capped).unwrap();
+        let kept = match_pair(0, 1, [&a, &b], None, (64, 48), false, &capped).unwrap();
         let knn = knn2(&a, &b);
         let smallest = knn.best.iter().map(|b| b.1).fold(f32::INFINITY, f32::min);
         assert!(

@@ -27,6 +27,9 @@ pub struct SceneSpec {
     /// Camera offsets along the viewing axis, uniform in +-this (world units; 0: all cameras on
     /// the z = 0 plane).
     pub depth_jitter: f64,
+    /// The lens's radial distortion, COLMAP's SIMPLE_RADIAL `k1` (0: a pinhole): the images
+    /// are traced through it and `poses.json` gives it, as LLFF's scenes do.
+    pub k1: f64,
     /// The seed of the textures and the layout.
     pub seed: u64,
 }
@@ -41,6 +44,7 @@ impl Default for SceneSpec {
             max_turn_deg: 2.0,
             sphere_depth: 3.2,
             depth_jitter: 0.0,
+            k1: 0.0,
             seed: 1,
         }
     }
@@ -212,11 +216,12 @@ impl Scene {
                         f64::from(s % 3) / 3.0 - 1.0 / 3.0,
                         f64::from(s / 3) / 3.0 - 1.0 / 3.0,
                     );
-                    let d_cam = DVec3::new(
+                    let q = glam::DVec2::new(
                         (f64::from(x) + sx - cx) / self.focal,
                         (f64::from(y) + sy - cy) / self.focal,
-                        1.0,
                     );
+                    let p = crate::geom::lens::undistort(&[self.spec.k1], q).unwrap_or(q);
+                    let d_cam = p.extend(1.0);
                     c += self.trace(pose.translation, pose.matrix3 * d_cam);
                 }
                 let c = (c / 9.0).clamp(DVec3::ZERO, DVec3::ONE) * 255.0;
@@ -246,7 +251,7 @@ impl Scene {
             let rows: Vec<Vec<f64>> = (0..3)
                 .map(|r| vec![m.x_axis[r], m.y_axis[r], m.z_axis[r], t[r]])
                 .collect();
-            frames.push(serde_json::json!({
+            let mut frame = serde_json::json!({
                 "file": format!("images/{name}"),
                 "c2w": rows,
                 "fx": self.focal,
@@ -255,7 +260,12 @@ impl Scene {
                 "cy": f64::from(h) / 2.0 - 0.5,
                 "width": w,
                 "height": h,
-            }));
+            });
+            if self.spec.k1 != 0.0 {
+                frame["distortion"] =
+                    serde_json::json!({ "model": "SIMPLE_RADIAL", "k1": self.spec.k1 });
+            }
+            frames.push(frame);
         }
         let json = serde_json::json!({
             "scene": format!("sanerf synthetic (seed {})", self.spec.seed),

@@ -82,12 +82,21 @@ pub fn solve_pnp(
         [0.0, 0.0, 1.0],
     ];
     let k = Mat::from_slice_2d(&k).map_err(cv)?;
+    // The lens distortion, `k1 k2 p1 p2 k3` as OpenCV orders them; none when empty.
+    let dist = if camera.is_distorted() {
+        Mat::from_slice(&camera.distortion)
+            .map_err(cv)?
+            .try_clone()
+            .map_err(cv)?
+    } else {
+        Mat::default()
+    };
     let (mut rvec, mut tvec, mut inliers) = (Mat::default(), Mat::default(), Mat::default());
     let found = opencv::calib3d::solve_pnp_ransac(
         &object,
         &image,
         &k,
-        &opencv::core::no_array(),
+        &dist,
         &mut rvec,
         &mut tvec,
         false,
@@ -123,7 +132,7 @@ pub fn solve_pnp(
         &object_in,
         &image_in,
         &k,
-        &opencv::core::no_array(),
+        &dist,
         &mut rvec,
         &mut tvec,
         opencv::core::TermCriteria::new(
@@ -285,6 +294,45 @@ mod tests {
             height: 72,
             distortion: Vec::new(),
         }
+    }
+
+    /// Through a distorted lens PnP recovers the pose when it models the lens, and is off by
+    /// far more when it does not.
+    #[test]
+    fn pnp_models_the_lens_distortion() {
+        let mut cam = camera();
+        cam.distortion = vec![-0.2, 0.05, 0.001, -0.002];
+        let truth = Affine3A::from_rotation_translation(
+            glam::Quat::from_euler(glam::EulerRot::XYZ, 0.02, 0.04, -0.01),
+            Vec3::new(-0.2, 0.1, 0.1),
+        );
+        let mut rng = SplitMix64::new(5);
+        let (mut points, mut pixels) = (Vec::new(), Vec::new());
+        for _ in 0..80 {
+            let p = Vec3::new(
+                rng.unit() * 4.0 - 2.0,
+                rng.unit() * 3.0 - 1.5,
+                2.5 + rng.unit() * 4.0,
+            );
+            let c = truth.inverse().transform_point3(p);
+            let px = cam.pixel(glam::DVec2::new(f64::from(c.x / c.z), f64::from(c.y / c.z)));
+            points.push(p);
+            pixels.push([px.x as f32, px.y as f32]);
+        }
+        let error = |camera: &Pinhole| {
+            solve_pnp(&points, &pixels, camera).map_or(f64::INFINITY, |r| {
+                crate::geom::sim3::rotation_angle_deg(
+                    &(crate::geom::affine_f64(&truth).matrix3.transpose()
+                        * crate::geom::affine_f64(&r.pose).matrix3),
+                )
+            })
+        };
+        let modelled = error(&cam);
+        let ignored = error(&camera());
+        assert!(
+            modelled < 0.02 && ignored > 5.0 * modelled.max(0.02),
+            "{modelled} degrees with the lens modelled, {ignored} with it ignored"
+        );
     }
 
     /// PnP recovers a known pose from exact projections, with a fifth of them replaced by

@@ -67,6 +67,10 @@ pub const MIN_PARALLAX_DEG: f64 = 1.0;
 /// RANSAC's threshold for the essential matrix, pixels.
 const ESSENTIAL_PX: f64 = 1.0;
 
+/// How far, in baselines, the first pair's triangulated points may lie when too few lie within
+/// OpenCV's 50.
+const FAR_BASELINES: f64 = 1000.0;
+
 /// Rounds of resection after every view is registered: each view again by PnP, from the points
 /// that all the others triangulate.
 const RESECTION_ROUNDS: usize = 2;
@@ -116,16 +120,13 @@ pub enum SfmError {
     Pair(String),
 }
 
-/// Normalised image coordinates of pixel `px` of frame `frame` (OpenCV pixel centres), in
-/// `f64` throughout: [`super::polish`]'s bearing rounds through `f32`, which on Herz-Jesu-P8
-/// changed RANSAC's inliers and the start (2.13 -> 2.27 degrees aligned).
+/// Normalised image coordinates of pixel `px` of frame `frame` (OpenCV pixel centres), the lens
+/// distortion undone, in `f64` throughout: [`super::polish`]'s bearing rounds through `f32`,
+/// which on Herz-Jesu-P8 changed RANSAC's inliers and the start (2.13 -> 2.27 degrees aligned).
 fn normalised(setup: &Setup, frame: usize, px: [f32; 2]) -> DVec3 {
-    let c = &setup.cameras[frame];
-    DVec3::new(
-        (f64::from(px[0]) - c.cx) / c.fx,
-        (f64::from(px[1]) - c.cy) / c.fy,
-        1.0,
-    )
+    setup.cameras[frame]
+        .normalised(f64::from(px[0]), f64::from(px[1]))
+        .extend(1.0)
 }
 
 /// The correspondences of each pair of training views `(a, b)`, `a < b`, from the verified
@@ -203,18 +204,49 @@ fn relative_pose(
             pixels.len()
         )));
     }
-    // With several solutions OpenCV stacks them; the first is RANSAC's best.
-    let mut e3 = [[0.0f64; 3]; 3];
-    for (r, row) in e3.iter_mut().enumerate() {
-        for (c, v) in row.iter_mut().enumerate() {
-            *v = *e.at_2d::<f64>(r as i32, c as i32).map_err(cv)?;
+    // With several solutions OpenCV stacks them: each one's pose, and the one that the most
+    // correspondences pass (RANSAC's inliers in front of both cameras).
+    let mut best: Option<(i32, Mat, Mat)> = None;
+    for k in 0..e.rows() / 3 {
+        let mut e3 = [[0.0f64; 3]; 3];
+        for (r, row) in e3.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = *e.at_2d::<f64>(3 * k + r as i32, c as i32).map_err(cv)?;
+            }
+        }
+        let e3 = Mat::from_slice_2d(&e3).map_err(cv)?;
+        // OpenCV drops points beyond 50 baselines as at infinity; a forward-facing pair's short
+        // baseline can put most of them there (fern_small's first pair with its lens modelled:
+        // 28 of 67 inliers within 50), so then FAR_BASELINES.
+        for far in [50.0, FAR_BASELINES] {
+            let (mut r, mut t) = (Mat::default(), Mat::default());
+            let mut m = mask.try_clone().map_err(cv)?;
+            let n = opencv::calib3d::recover_pose_triangulated(
+                &e3,
+                &pa,
+                &pb,
+                &eye,
+                &mut r,
+                &mut t,
+                far,
+                &mut m,
+                &mut opencv::core::no_array(),
+            )
+            .map_err(cv)?;
+            if best.as_ref().is_none_or(|b| n > b.0) {
+                best = Some((n, r, t));
+            }
+            if usize::try_from(n).unwrap_or(0) >= MIN_PAIR_MATCHES {
+                break;
+            }
         }
     }
-    let e3 = Mat::from_slice_2d(&e3).map_err(cv)?;
-    let (mut r, mut t) = (Mat::default(), Mat::default());
-    let inliers =
-        opencv::calib3d::recover_pose_estimated(&e3, &pa, &pb, &eye, &mut r, &mut t, &mut mask)
-            .map_err(cv)?;
+    let Some((inliers, r, t)) = best else {
+        return Err(SfmError::Pair(format!(
+            "no essential matrix from {} correspondences",
+            pixels.len()
+        )));
+    };
     let inliers = usize::try_from(inliers).unwrap_or(0);
     if inliers < MIN_PAIR_MATCHES {
         return Err(SfmError::Pair(format!(

@@ -2,10 +2,11 @@
 //! fern_small scene (20 LLFF photographs at 252x189), evaluated by `sanerf-eval` against the
 //! scene's COLMAP poses, which the run never reads.
 //!
-//! Measured on 2026-12-24 (release build): ATE 0.34 % of the camera path, rotation 0.18
-//! degrees in the reference camera's frame, test PSNR 25.16 dB over the 3 test views. The
-//! poses' start alone (the same run with `loss.freeze_poses = true`) is 0.66 % and 0.23
-//! degrees, which the ATE bound refuses: the test fails if joint training stops moving the
+//! Measured on 2026-12-25 (release build, the lens distortion modelled): ATE 0.36 % of the
+//! camera path, rotation 0.13 degrees in the reference camera's frame, test PSNR 24.78 dB over
+//! the 3 test views (without the lens, 2026-12-24: 0.34 %, 0.18 and 25.16). The poses' start
+//! alone (the same run with `loss.freeze_poses = true`) is 0.68 % and 0.20 degrees, which the
+//! ATE bound refuses: the test fails if joint training stops moving the
 //! poses towards COLMAP's. The preset before this one (the CNN from a random start at
 //! 126x94) ended at 30 % and 17.69 dB, which every bound refuses.
 #![allow(clippy::unwrap_used, reason = "test helpers fail the test loudly")]

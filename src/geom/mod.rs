@@ -84,7 +84,7 @@ impl Pinhole {
     /// inverse of the lens model does not converge (see [`Self::distortion_inverts`]) the pixel's
     /// distorted coordinates.
     pub fn normalised(&self, x: f64, y: f64) -> glam::DVec2 {
-        let q = glam::DVec2::new((x - self.cx) / self.fx, (y - self.cy) / self.fy);
+        let q = self.distorted_normalised(x, y);
         if self.is_distorted() {
             lens::undistort(&self.distortion, q).unwrap_or(q)
         } else {
@@ -92,20 +92,29 @@ impl Pinhole {
         }
     }
 
+    /// Pixel `(x, y)` through `K^-1` alone, the lens distortion kept.
+    fn distorted_normalised(&self, x: f64, y: f64) -> glam::DVec2 {
+        glam::DVec2::new((x - self.cx) / self.fx, (y - self.cy) / self.fy)
+    }
+
+    /// Normalised image coordinates `q` through `K` alone.
+    fn k_pixel(&self, q: glam::DVec2) -> glam::DVec2 {
+        glam::DVec2::new(q.x * self.fx + self.cx, q.y * self.fy + self.cy)
+    }
+
     /// Where pixel `(x, y)` would lie without the lens distortion (the same `K`).
     pub fn undistorted_pixel(&self, x: f64, y: f64) -> glam::DVec2 {
-        let p = self.normalised(x, y);
-        glam::DVec2::new(p.x * self.fx + self.cx, p.y * self.fy + self.cy)
+        self.k_pixel(self.normalised(x, y))
     }
 
     /// The pixel of the undistorted normalised image coordinates `p`.
     pub fn pixel(&self, p: glam::DVec2) -> glam::DVec2 {
-        let q = lens::distort(&self.distortion, p);
-        glam::DVec2::new(q.x * self.fx + self.cx, q.y * self.fy + self.cy)
+        self.k_pixel(lens::distort(&self.distortion, p))
     }
 
-    /// Whether the lens model inverts over the whole image: at its corners and edge midpoints
-    /// [`Self::normalised`] converges and maps back to the pixel within 1e-6 px.
+    /// Whether the lens model inverts over the whole image: at its corners and the midpoints of
+    /// its top and left edges [`Self::normalised`] converges and maps back to the pixel within
+    /// 1e-6 px.
     pub fn distortion_inverts(&self) -> bool {
         if !self.is_distorted() {
             return true;
@@ -121,8 +130,7 @@ impl Pinhole {
         ]
         .into_iter()
         .all(|(x, y)| {
-            let q = glam::DVec2::new((x - self.cx) / self.fx, (y - self.cy) / self.fy);
-            lens::undistort(&self.distortion, q)
+            lens::undistort(&self.distortion, self.distorted_normalised(x, y))
                 .is_some_and(|p| (self.pixel(p) - glam::DVec2::new(x, y)).length() < 1e-6)
         })
     }

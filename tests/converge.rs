@@ -214,8 +214,10 @@ fn the_reference_poses_stay_close_to_where_they_start() {
 /// is then fitted to them (`pose_net.epipolar_fit_passes`, ours). Polished as early as step 300,
 /// its poses (ATE 14 % of the path then; per-frame poses are at 8 % by step 200) land in a
 /// wrong epipolar minimum (0.257 px against 0.211 px, ATE 36 %), so its polish comes every 500
-/// steps (with 30 fitting passes). Seed 0: 1.32 % and 0.20 degrees, 500 steps after the last
-/// polish, since `rescale_near` became a default (1.97 % and 0.34 before; 1.90 % and 0.42 with
+/// steps (with 30 fitting passes after the first, and 1200 steps, 58 passes, from 5e-5 after the
+/// later ones: `epipolar_refit_steps`). Seed 0: 1.37 % and 0.23 degrees, 500 steps after the last
+/// polish (1.30 % and 0.20 with 30 passes from 5e-4 after every polish, 2026-12-25; 1.32 % and
+/// 0.20 when `rescale_near` became a default; 1.97 % and 0.34 before; 1.90 % and 0.42 with
 /// `matrixmultiply` as the GEMM); seeds 1 and 2 (measured before the default, with
 /// `matrixmultiply`): 1.55 % and 0.21, 1.44 % and 0.29. Without the polish the same
 /// schedule leaves it at 7.9 % and 2.35 degrees.

@@ -79,10 +79,27 @@ pub struct PoseNetConfig {
     /// Huber threshold of the epipolar polish, pixels.
     pub epipolar_huber_px: f64,
     /// `cnn`: passes over the training triplets that fit the pose net to the polished poses
-    /// after each epipolar polish (one Adam step per triplet and pass, the rate falling from
-    /// `lr` to a tenth of it over the fit: a pose-net forward and backward pass each, about
-    /// 0.13 s on one core at 504x378).
+    /// after the first epipolar polish (one Adam step per triplet and pass, the rate falling
+    /// from `lr` to a tenth of it over the fit: a pose-net forward and backward pass each,
+    /// 40-90 ms on one core at 504x378). Later polishes: `epipolar_refit_steps`.
     pub epipolar_fit_passes: usize,
+    /// `cnn`: pose-net steps (one triplet each) of the fit after every polish but the first,
+    /// rounded up to whole passes over the training triplets (ours). The first fit moves the
+    /// net far, from where the random start and photometric training left it (fern: output RMS
+    /// 0.113 from the polished poses); later ones correct a net that sits near the polished
+    /// poses, which a fresh Adam at `lr` first throws off (fern's second polish: RMS 0.014
+    /// before the fit, 0.016-0.030 over its first 17 passes, 0.0044 after all 30). In steps,
+    /// not passes, so that a scene of few triplets gets enough: 1200 are 10 passes of fern's
+    /// 120 triplets, 4 of flower's 378 and 58 of the generated scene's 21 (whose fit at step
+    /// 1000 ended at an output RMS of 0.0033 after 10 passes, 0.0003 after 57).
+    pub epipolar_refit_steps: usize,
+    /// `cnn`: the learning rate at which the fits after every polish but the first start,
+    /// falling to a tenth over each (the first starts at `lr`). Fern's second polish, 10 passes:
+    /// output RMS 0.0027 from 5e-5 or 1e-4, 0.0025 from 2.5e-5, against 0.0044 after 30 passes
+    /// from 5e-4; flower's third: 0.0026 before the fit, 0.0016 after 4 passes from 5e-5 (0.0014
+    /// after 10), 0.0046 after 30 from 5e-4 (tools/EXPERIMENTS.md, "The pose net's fit after
+    /// later polishes").
+    pub epipolar_refit_lr: f32,
     /// Where set (0: never; default 1.333, as every real-scene preset), each epipolar polish,
     /// the sfm start and known poses then scale the world about the reference camera so that
     /// the nearest 1 % of the training correspondences, triangulated at the polished poses,
@@ -118,6 +135,8 @@ impl Default for PoseNetConfig {
             epipolar_hold: 100,
             epipolar_huber_px: 2.0,
             epipolar_fit_passes: 30,
+            epipolar_refit_steps: 1200,
+            epipolar_refit_lr: 5e-5,
             rescale_near: 1.333,
             accumulate: 1,
         }
@@ -155,6 +174,19 @@ impl PoseNetConfig {
             && step > 0
             && step.is_multiple_of(self.epipolar_every)
             && (self.epipolar_until == 0 || step <= self.epipolar_until)
+    }
+
+    /// `cnn`: the passes over `triplets` training triplets and the starting learning rate of
+    /// the pose net's fit after the polish before `step`: `epipolar_fit_passes` from `lr` after
+    /// the first polish, and `epipolar_refit_steps` in whole passes (at least one) from
+    /// `epipolar_refit_lr` after every later one.
+    pub fn fit_at(&self, step: u64, triplets: usize) -> (usize, f32) {
+        if step <= self.epipolar_every {
+            (self.epipolar_fit_passes, self.lr)
+        } else {
+            let passes = self.epipolar_refit_steps.div_ceil(triplets.max(1)).max(1);
+            (passes, self.epipolar_refit_lr)
+        }
     }
 
     /// Whether `step` leaves the poses where the last epipolar polish (or the `sfm` start) put
@@ -214,6 +246,11 @@ impl PoseNetConfig {
         check(
             "pose_net.epipolar_huber_px",
             self.epipolar_huber_px,
+            Bound::Positive,
+        )?;
+        check(
+            "pose_net.epipolar_refit_lr",
+            self.epipolar_refit_lr,
             Bound::Positive,
         )?;
         check(
@@ -364,14 +401,11 @@ fn epipolar_polish_system(
     let state = &mut trainer.0;
     let Some(fp) = &mut state.frame_poses else {
         let poses = current_poses(state, s);
-        let settings = (
-            cfg.epipolar_huber_px,
-            cfg.epipolar_steps,
-            cfg.epipolar_fit_passes,
-        );
+        let (passes, lr) = cfg.fit_at(step.0, s.train_triplets().count());
+        let settings = (cfg.epipolar_huber_px, cfg.epipolar_steps, passes);
         let Some((placed, r)) = polish_net(
             &mut state.pose_net,
-            cfg.adam(),
+            AdamConfig { lr, ..cfg.adam() },
             s,
             &poses,
             &matches,
@@ -402,7 +436,7 @@ fn epipolar_polish_system(
             r.solve.rms_px_before,
             r.solve.rms_px_after,
             r.solve.steps,
-            cfg.epipolar_fit_passes,
+            passes,
             r.fit_rms.0,
             r.fit_rms.1,
             rescaled(r.scale)
